@@ -1,0 +1,83 @@
+//! `lagrasp bench`: throughput figures, one JSON object per line with `--json`
+//! (`name`, `envs`, `threads`, `per_s`, and extra keys per bench).
+//!
+//! Speed is measured here and in `benches/` (criterion), never in a timed test.
+
+use std::time::Instant;
+
+use serde_json::json;
+
+use crate::policy::BaselinePolicy;
+use crate::render::cpu::CpuRenderer;
+use crate::scene::SceneSpec;
+use crate::sim::VecEnv;
+
+/// Agent steps/s of a VecEnv of `envs` worlds on `threads` threads under the random policy,
+/// and how an agent step compares with the rapier steps inside it.
+pub fn physics(scene: &SceneSpec, envs: usize, threads: usize, seconds: f64, seed: u64)
+    -> anyhow::Result<serde_json::Value> {
+    let mut env = VecEnv::new(scene, envs, seed, threads)?;
+    let mut policy = BaselinePolicy::parse("random", envs, seed)?;
+    let (mut actions, mut outs) = (Vec::new(), Vec::new());
+    // Warm-up: caches, allocations, and a mix of episode phases.
+    for _ in 0..10 {
+        policy.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+    }
+    for w in env.worlds_mut() {
+        w.profile = true;
+        w.physics_nanos = 0;
+    }
+    let steps0: u64 = env.worlds().iter().map(|w| w.physics_steps).sum();
+    let (mut agent_steps, t0) = (0u64, Instant::now());
+    let mut stepping = 0f64;
+    while t0.elapsed().as_secs_f64() < seconds || agent_steps == 0 {
+        policy.act(&env, &mut actions);
+        let ts = Instant::now();
+        env.step(&actions, &mut outs);
+        stepping += ts.elapsed().as_secs_f64();
+        agent_steps += envs as u64;
+    }
+    let physics_steps: u64 = env.worlds().iter().map(|w| w.physics_steps).sum::<u64>() - steps0;
+    let rapier_s: f64 = env.worlds().iter().map(|w| w.physics_nanos as f64 * 1e-9).sum();
+    // Work per thread: the stepping wall time times the threads that shared it.
+    let agent_thread_s = stepping * threads as f64;
+    Ok(json!({
+        "name": "physics",
+        "envs": envs,
+        "threads": threads,
+        "per_s": agent_steps as f64 / stepping,
+        "physics_steps_per_agent_step": physics_steps as f64 / agent_steps as f64,
+        "rapier_step_us": rapier_s / physics_steps as f64 * 1e6,
+        "agent_step_us_per_thread": agent_thread_s / agent_steps as f64 * 1e6,
+        // An agent step's cost over (its physics steps x one bare rapier step), measured in this
+        // run; meaningful on 1 thread (on more, it includes waiting for the slowest chunk).
+        "agent_over_rapier": agent_thread_s / rapier_s,
+    }))
+}
+
+/// Frames/s of the CPU renderer over `envs` environments on `threads` threads.
+pub fn render_cpu(scene: &SceneSpec, envs: usize, threads: usize, seconds: f64, seed: u64)
+    -> anyhow::Result<serde_json::Value> {
+    let mut env = VecEnv::new(scene, envs, seed, threads)?;
+    let mut policy = BaselinePolicy::parse("random", envs, seed)?;
+    let (mut actions, mut outs) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        policy.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+    }
+    let renderer = CpuRenderer::new(scene);
+    let mut frames = Vec::new();
+    env.render_cpu(&renderer, &mut frames);
+    let (mut n, t0) = (0u64, Instant::now());
+    while t0.elapsed().as_secs_f64() < seconds || n == 0 {
+        env.render_cpu(&renderer, &mut frames);
+        n += envs as u64;
+    }
+    Ok(json!({
+        "name": "render-cpu",
+        "envs": envs,
+        "threads": threads,
+        "per_s": n as f64 / t0.elapsed().as_secs_f64(),
+    }))
+}

@@ -1,0 +1,76 @@
+//! `lagrasp eval`: run a policy for a number of episodes and summarise them.
+
+use serde::Serialize;
+
+use crate::policy::BaselinePolicy;
+use crate::scene::SceneSpec;
+use crate::sim::VecEnv;
+
+/// One finished episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct EpisodeRecord {
+    pub env: usize,
+    pub ext_return: f32,
+    pub steps: u32,
+    pub success: bool,
+    pub toppled: bool,
+}
+
+/// The summary `eval --json` prints.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalSummary {
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub topple_rate: f64,
+    pub mean_return: f64,
+    pub mean_steps: f64,
+}
+
+impl EvalSummary {
+    pub fn from_records(r: &[EpisodeRecord]) -> Self {
+        let n = r.len().max(1) as f64;
+        Self {
+            episodes: r.len(),
+            success_rate: r.iter().filter(|e| e.success).count() as f64 / n,
+            topple_rate: r.iter().filter(|e| e.toppled).count() as f64 / n,
+            mean_return: r.iter().map(|e| e.ext_return as f64).sum::<f64>() / n,
+            mean_steps: r.iter().map(|e| e.steps as f64).sum::<f64>() / n,
+        }
+    }
+}
+
+/// Runs `policy` until `episodes` episodes have finished. Each environment runs its own quota
+/// (episodes split evenly over environments, the first ones taking the remainder), so short
+/// episodes are not over-represented; the records come back in (env, episode) order.
+pub fn run_episodes(
+    scene: &SceneSpec,
+    policy: &mut BaselinePolicy,
+    episodes: usize,
+    envs: usize,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<Vec<EpisodeRecord>> {
+    let envs = envs.clamp(1, episodes.max(1));
+    let mut env = VecEnv::new(scene, envs, seed, threads)?;
+    let quota: Vec<usize> = (0..envs)
+        .map(|i| episodes / envs + usize::from(i < episodes % envs))
+        .collect();
+    let mut per_env: Vec<Vec<EpisodeRecord>> = vec![Vec::new(); envs];
+    let (mut actions, mut outs) = (Vec::new(), Vec::new());
+    while per_env.iter().zip(&quota).any(|(r, &q)| r.len() < q) {
+        policy.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+        for (i, o) in outs.iter().enumerate() {
+            if o.done && per_env[i].len() < quota[i] {
+                per_env[i].push(EpisodeRecord {
+                    env: i,
+                    ext_return: o.episode_return,
+                    steps: o.episode_steps,
+                    success: o.success,
+                    toppled: o.toppled,
+                });
+            }
+        }
+    }
+    Ok(per_env.into_iter().flatten().collect())
+}

@@ -1,0 +1,10 @@
+//! lagrasp: Deep ICAC + LA-Imagination (Hafez et al.), robotic grasping from pixels.
+//!
+//! See `ARCHITECTURE.md` for the map of modules and the data flow of one training step.
+
+pub mod bench;
+pub mod eval;
+pub mod policy;
+pub mod render;
+pub mod scene;
+pub mod sim;

@@ -1,0 +1,197 @@
+//! The `lagrasp` command line. Parsing only: every command calls into the library.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use lagrasp::eval::{run_episodes, EvalSummary};
+use lagrasp::policy::{scripted_action, BaselinePolicy};
+use lagrasp::render::{cpu::CpuRenderer, save_grid_png, FRAME_LEN};
+use lagrasp::scene::SceneSpec;
+use lagrasp::sim::{GraspWorld, VecEnv};
+
+#[derive(Parser)]
+#[command(name = "lagrasp", version, about = "Deep ICAC + LA-Imagination: grasping from pixels")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Args, Clone)]
+struct Common {
+    /// Scene file (TOML); the embedded scenes/nico_grasp.toml when absent.
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Master seed; every environment's seed derives from it.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Write the camera frames of N environments (or of one scripted episode) as a PNG.
+    Render {
+        #[command(flatten)]
+        common: Common,
+        /// Environments in the grid.
+        #[arg(long, default_value_t = 8)]
+        envs: usize,
+        /// Random-policy steps to take before the snapshot (0 = first frames of episodes).
+        #[arg(long, default_value_t = 0)]
+        steps: usize,
+        /// Record one scripted episode, one frame per step, instead of a grid of environments.
+        #[arg(long)]
+        episode: bool,
+        /// Upscaling factor of each 64x32 frame.
+        #[arg(long, default_value_t = 6)]
+        scale: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Evaluate a policy: success rate, topple rate, mean return, mean episode length.
+    Eval {
+        #[command(flatten)]
+        common: Common,
+        /// `scripted` (privileged oracle) or `random`.
+        #[arg(long, default_value = "scripted")]
+        policy: String,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 8)]
+        envs: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Throughput benchmarks.
+    Bench {
+        what: BenchKind,
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Thread counts, comma-separated (e.g. `1,2`); one result line each.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        threads: Vec<usize>,
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// One JSON object per line.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BenchKind {
+    /// Agent steps/s of the VecEnv (random policy).
+    Physics,
+    /// Frames/s of the CPU renderer.
+    RenderCpu,
+}
+
+fn threads_or_all(t: usize) -> usize {
+    if t == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        t
+    }
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Render { common, envs, steps, episode, scale, out } => {
+            let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
+            let renderer = CpuRenderer::new(&scene);
+            let mut frames = Vec::new();
+            let cols;
+            if episode {
+                let mut w = GraspWorld::new(std::sync::Arc::new(scene.clone()), common.seed);
+                let mut prims = vec![Default::default(); w.primitive_count()];
+                let mut frame = vec![0u8; FRAME_LEN];
+                loop {
+                    w.primitives(&mut prims);
+                    renderer.render_frame(&prims, &mut frame);
+                    frames.extend_from_slice(&frame);
+                    let o = w.step(scripted_action(&w.privileged(), scene.arm.max_step_deg));
+                    if o.done {
+                        w.primitives(&mut prims);
+                        renderer.render_frame(&prims, &mut frame);
+                        frames.extend_from_slice(&frame);
+                        eprintln!(
+                            "scripted episode: {} steps, return {}, success {}, toppled {}",
+                            o.episode_steps, o.episode_return, o.success, o.toppled
+                        );
+                        break;
+                    }
+                }
+                cols = 8;
+            } else {
+                let mut env = VecEnv::new(&scene, envs, common.seed, threads_or_all(common.threads))?;
+                let mut policy = BaselinePolicy::parse("random", envs, common.seed)?;
+                let (mut actions, mut outs) = (Vec::new(), Vec::new());
+                for _ in 0..steps {
+                    policy.act(&env, &mut actions);
+                    env.step(&actions, &mut outs);
+                }
+                env.render_cpu(&renderer, &mut frames);
+                cols = (envs as f64).sqrt().ceil() as usize;
+            }
+            save_grid_png(&frames, cols, scale.max(1), &out)?;
+            eprintln!("wrote {} frame(s) to {}", frames.len() / FRAME_LEN, out.display());
+        }
+        Cmd::Eval { common, policy, episodes, envs, json } => {
+            let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
+            let mut pol = BaselinePolicy::parse(&policy, envs, common.seed)?;
+            let t0 = std::time::Instant::now();
+            let records = run_episodes(
+                &scene,
+                &mut pol,
+                episodes,
+                envs,
+                common.seed,
+                threads_or_all(common.threads),
+            )?;
+            let s = EvalSummary::from_records(&records);
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!(
+                    "policy {policy}: {} episodes, success {:.1}%, toppled {:.1}%, mean return {:.3}, mean steps {:.2} ({:.1} s)",
+                    s.episodes,
+                    100.0 * s.success_rate,
+                    100.0 * s.topple_rate,
+                    s.mean_return,
+                    s.mean_steps,
+                    t0.elapsed().as_secs_f64()
+                );
+            }
+        }
+        Cmd::Bench { what, scene, envs, threads, seconds, seed, json } => {
+            let scene = SceneSpec::load_or_default(scene.as_deref())?;
+            for t in threads {
+                let t = threads_or_all(t);
+                let v = match what {
+                    BenchKind::Physics => lagrasp::bench::physics(&scene, envs, t, seconds, seed),
+                    BenchKind::RenderCpu => {
+                        lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)
+                    }
+                }
+                .context("benchmark failed")?;
+                if json {
+                    println!("{v}");
+                } else {
+                    println!("{}", serde_json::to_string_pretty(&v)?);
+                }
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,361 @@
+//! Scene files: a TOML description of the grasp world, parsed and validated into a [`SceneSpec`].
+//!
+//! `scenes/nico_grasp.toml` is the default and is embedded in the binary ([`SceneSpec::default_scene`]).
+//! Every field is required; unknown fields, missing fields, wrong types and out-of-range values are
+//! errors that name the file and the field (e.g. `glass.radius`) and, for ranges, the allowed range.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+/// The embedded default scene.
+pub const DEFAULT_SCENE_TOML: &str = include_str!("../scenes/nico_grasp.toml");
+/// The name the embedded scene reports in errors and logs.
+pub const DEFAULT_SCENE_NAME: &str = "scenes/nico_grasp.toml (embedded)";
+
+/// A whole scene: task rules, physics settings, bodies, camera and light.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SceneSpec {
+    pub task: TaskSpec,
+    pub physics: PhysicsSpec,
+    pub table: TableSpec,
+    pub glass: GlassSpec,
+    pub arm: ArmSpec,
+    pub hand: HandSpec,
+    pub camera: CameraSpec,
+    pub light: LightSpec,
+}
+
+/// Episode rules (§V).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSpec {
+    /// T: the episode length (§V: 50).
+    pub max_steps: u32,
+    /// r_ext on a successful grasp (§V: +10).
+    pub success_reward: f32,
+    /// r_ext when the glass is toppled (§V: -10).
+    pub topple_reward: f32,
+    /// Success threshold on the glass-to-hand centre distance after the check rotation (§V: 0.04 m).
+    pub success_distance: f32,
+    /// The check rotation opposite to the last shoulder move (§V: 20°).
+    pub check_rotation_deg: f32,
+    /// Tilt of the glass's axis from vertical past which it counts as toppled (not in the paper).
+    pub topple_tilt_deg: f32,
+    /// Which way the check rotation turns (§V is ambiguous, so this is a field):
+    /// `opposite_last_move` (§V read literally: opposite to the shoulder's last move) or
+    /// `toward_start` (always back towards the episode's start angle, i.e. out of the hand's
+    /// opening, so only a grip carries the glass).
+    pub check_direction: CheckDirection,
+}
+
+/// See [`TaskSpec::check_direction`].
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CheckDirection {
+    OppositeLastMove,
+    TowardStart,
+}
+
+/// Physics settings of one rapier world.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PhysicsSpec {
+    /// Seconds per physics step.
+    pub dt: f32,
+    /// Physics steps after each action, so the motors settle.
+    pub steps_per_action: u32,
+    /// Physics steps to close the hand in a grasp attempt.
+    pub close_steps: u32,
+    /// Physics steps of the check rotation.
+    pub check_steps: u32,
+    /// Physics steps to open the hand and turn back after a failed check.
+    pub release_steps: u32,
+    /// rapier's `num_solver_iterations` (its internal substeps).
+    pub solver_iterations: u32,
+    /// rapier's `length_unit`: the typical size of an object, in metres.
+    pub length_unit: f32,
+    /// Gravity along y [m/s²].
+    pub gravity: f32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TableSpec {
+    pub center: [f32; 3],
+    pub half_extents: [f32; 3],
+    pub friction: f32,
+    pub colour: [f32; 3],
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GlassSpec {
+    pub radius: f32,
+    pub height: f32,
+    pub mass: f32,
+    pub friction: f32,
+    pub colour: [f32; 3],
+    /// Range of shoulder angles [deg] at which the glass centre spawns on the hand's arc.
+    pub spawn_deg: [f32; 2],
+    /// Uniform radial jitter of the spawn position around the arc [m].
+    pub spawn_radius_jitter: f32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ArmSpec {
+    /// A point on the vertical shoulder axis, at hand height.
+    pub shoulder: [f32; 3],
+    /// The shoulder joint's range [deg] (§V: ±100°).
+    pub limits_deg: [f32; 2],
+    /// Shoulder angle at the start of each episode [deg].
+    pub start_deg: f32,
+    /// Shoulder move for |a_shoulder| = 1 [deg] (§V: "capped at 20 units").
+    pub max_step_deg: f32,
+    pub link_radius: f32,
+    pub link_mass: f32,
+    pub motor_stiffness: f32,
+    pub motor_damping: f32,
+    pub motor_max_force: f32,
+    pub colour: [f32; 3],
+    pub pedestal_radius: f32,
+    pub pedestal_colour: [f32; 3],
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HandSpec {
+    /// Distance of the hand centre from the shoulder axis [m].
+    pub reach: f32,
+    pub palm_half_extents: [f32; 3],
+    /// Clearance between a centred glass and the palm [m].
+    pub palm_gap: f32,
+    pub finger_length: f32,
+    pub finger_radius: f32,
+    pub finger_mass: f32,
+    pub finger_friction: f32,
+    /// Distance of each finger hinge from the hand centre, across the sweep [m].
+    pub finger_spread: f32,
+    /// Heights of the two index fingers relative to the thumb [m].
+    pub index_heights: [f32; 2],
+    /// Finger angle outwards when the hand is open [deg].
+    pub open_deg: f32,
+    /// Finger target inwards when the hand is closed [deg]; past contact, so the motor squeezes.
+    pub close_deg: f32,
+    pub motor_stiffness: f32,
+    pub motor_damping: f32,
+    pub motor_max_force: f32,
+    pub palm_colour: [f32; 3],
+    pub thumb_colour: [f32; 3],
+    pub index_colour: [f32; 3],
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    pub eye: [f32; 3],
+    pub target: [f32; 3],
+    pub up: [f32; 3],
+    pub fov_y_deg: f32,
+    /// Frame width in pixels (§V: 64).
+    pub width: u32,
+    /// Frame height in pixels (§V: 32).
+    pub height: u32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LightSpec {
+    /// Direction towards the light (normalised on use).
+    pub direction: [f32; 3],
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub background: [f32; 3],
+}
+
+impl SceneSpec {
+    /// The embedded default scene (`scenes/nico_grasp.toml`).
+    pub fn default_scene() -> Self {
+        // The embedded file is validated by a unit test, so this cannot fail at run time.
+        Self::from_toml_str(DEFAULT_SCENE_TOML, DEFAULT_SCENE_NAME)
+            .expect("the embedded default scene is valid (tested)")
+    }
+
+    /// Loads and validates a scene file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read scene file {}", path.display()))?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The embedded default, or the file at `path` when one is given.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Self> {
+        match path {
+            Some(p) => Self::load(p),
+            None => Ok(Self::default_scene()),
+        }
+    }
+
+    /// Parses and validates scene TOML; `origin` names the file in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self> {
+        let spec: SceneSpec = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("scene file {origin}: {}", e.to_string().trim_end()))?;
+        spec.validate()
+            .map_err(|e| anyhow::anyhow!("scene file {origin}: {e}"))?;
+        Ok(spec)
+    }
+
+    /// Checks every value against its allowed range; the error names the field.
+    pub fn validate(&self) -> Result<()> {
+        let t = &self.task;
+        range("task.max_steps", t.max_steps as f32, 1.0, 100_000.0)?;
+        range("task.success_reward", t.success_reward, -1e6, 1e6)?;
+        range("task.topple_reward", t.topple_reward, -1e6, 1e6)?;
+        range("task.success_distance", t.success_distance, 1e-4, 1.0)?;
+        range("task.check_rotation_deg", t.check_rotation_deg, 0.0, 90.0)?;
+        range("task.topple_tilt_deg", t.topple_tilt_deg, 1.0, 90.0)?;
+
+        let p = &self.physics;
+        range("physics.dt", p.dt, 1e-4, 0.05)?;
+        range("physics.steps_per_action", p.steps_per_action as f32, 1.0, 1000.0)?;
+        range("physics.close_steps", p.close_steps as f32, 1.0, 1000.0)?;
+        range("physics.check_steps", p.check_steps as f32, 1.0, 1000.0)?;
+        range("physics.release_steps", p.release_steps as f32, 1.0, 1000.0)?;
+        range("physics.solver_iterations", p.solver_iterations as f32, 1.0, 64.0)?;
+        range("physics.length_unit", p.length_unit, 1e-3, 10.0)?;
+        range("physics.gravity", p.gravity, -100.0, 0.0)?;
+
+        let tb = &self.table;
+        vec3_range("table.center", tb.center, -10.0, 10.0)?;
+        vec3_range("table.half_extents", tb.half_extents, 1e-3, 10.0)?;
+        range("table.friction", tb.friction, 0.0, 10.0)?;
+        colour("table.colour", tb.colour)?;
+
+        let g = &self.glass;
+        range("glass.radius", g.radius, 0.005, 0.2)?;
+        range("glass.height", g.height, 0.01, 0.5)?;
+        range("glass.mass", g.mass, 1e-3, 10.0)?;
+        range("glass.friction", g.friction, 0.0, 10.0)?;
+        colour("glass.colour", g.colour)?;
+        ordered("glass.spawn_deg", g.spawn_deg, -180.0, 180.0)?;
+        range("glass.spawn_radius_jitter", g.spawn_radius_jitter, 0.0, 0.1)?;
+
+        let a = &self.arm;
+        vec3_range("arm.shoulder", a.shoulder, -10.0, 10.0)?;
+        ordered("arm.limits_deg", a.limits_deg, -180.0, 180.0)?;
+        range("arm.start_deg", a.start_deg, a.limits_deg[0], a.limits_deg[1])?;
+        range("arm.max_step_deg", a.max_step_deg, 0.1, 90.0)?;
+        range("arm.link_radius", a.link_radius, 1e-3, 0.2)?;
+        range("arm.link_mass", a.link_mass, 1e-3, 100.0)?;
+        range("arm.motor_stiffness", a.motor_stiffness, 0.0, 1e7)?;
+        range("arm.motor_damping", a.motor_damping, 0.0, 1e6)?;
+        range("arm.motor_max_force", a.motor_max_force, 1e-3, 1e7)?;
+        colour("arm.colour", a.colour)?;
+        range("arm.pedestal_radius", a.pedestal_radius, 1e-3, 0.5)?;
+        colour("arm.pedestal_colour", a.pedestal_colour)?;
+        range("glass.spawn_deg[0]", g.spawn_deg[0], a.limits_deg[0], a.limits_deg[1])?;
+        range("glass.spawn_deg[1]", g.spawn_deg[1], a.limits_deg[0], a.limits_deg[1])?;
+
+        let h = &self.hand;
+        range("hand.reach", h.reach, 0.05, 2.0)?;
+        vec3_range("hand.palm_half_extents", h.palm_half_extents, 1e-3, 0.5)?;
+        range("hand.palm_gap", h.palm_gap, 0.0, 0.1)?;
+        range("hand.finger_length", h.finger_length, 0.005, 0.5)?;
+        range("hand.finger_radius", h.finger_radius, 1e-3, 0.05)?;
+        range("hand.finger_mass", h.finger_mass, 1e-3, 10.0)?;
+        range("hand.finger_friction", h.finger_friction, 0.0, 10.0)?;
+        range("hand.finger_spread", h.finger_spread, g.radius, 0.5)?;
+        range("hand.index_heights[0]", h.index_heights[0], -0.2, 0.2)?;
+        range("hand.index_heights[1]", h.index_heights[1], -0.2, 0.2)?;
+        // §V: the finger joints' range is ±160°.
+        range("hand.open_deg", h.open_deg, 0.0, 160.0)?;
+        range("hand.close_deg", h.close_deg, -160.0, 160.0)?;
+        range("hand.motor_stiffness", h.motor_stiffness, 0.0, 1e7)?;
+        range("hand.motor_damping", h.motor_damping, 0.0, 1e6)?;
+        range("hand.motor_max_force", h.motor_max_force, 1e-3, 1e7)?;
+        colour("hand.palm_colour", h.palm_colour)?;
+        colour("hand.thumb_colour", h.thumb_colour)?;
+        colour("hand.index_colour", h.index_colour)?;
+
+        let c = &self.camera;
+        vec3_range("camera.eye", c.eye, -100.0, 100.0)?;
+        vec3_range("camera.target", c.target, -100.0, 100.0)?;
+        vec3_range("camera.up", c.up, -1.0, 1.0)?;
+        range("camera.fov_y_deg", c.fov_y_deg, 5.0, 150.0)?;
+        // §V: the only input is a 64x32 frame; the learner's layers are sized for it.
+        if c.width != 64 {
+            bail!("field `camera.width` = {} is not allowed: must be 64 (§V)", c.width);
+        }
+        if c.height != 32 {
+            bail!("field `camera.height` = {} is not allowed: must be 32 (§V)", c.height);
+        }
+        let fwd = glam::Vec3::from(c.target) - glam::Vec3::from(c.eye);
+        if fwd.length() < 1e-3 {
+            bail!("fields `camera.eye` and `camera.target` must differ");
+        }
+        if fwd.normalize().cross(glam::Vec3::from(c.up)).length() < 1e-3 {
+            bail!("field `camera.up` must not be parallel to the view direction");
+        }
+
+        let l = &self.light;
+        vec3_range("light.direction", l.direction, -1e3, 1e3)?;
+        if glam::Vec3::from(l.direction).length() < 1e-6 {
+            bail!("field `light.direction` must not be zero");
+        }
+        range("light.ambient", l.ambient, 0.0, 1.0)?;
+        range("light.diffuse", l.diffuse, 0.0, 1.0)?;
+        colour("light.background", l.background)?;
+        Ok(())
+    }
+}
+
+fn range(field: &str, v: f32, lo: f32, hi: f32) -> Result<()> {
+    if !v.is_finite() || v < lo || v > hi {
+        bail!("field `{field}` = {v} is out of range: allowed [{lo}, {hi}]");
+    }
+    Ok(())
+}
+
+fn vec3_range(field: &str, v: [f32; 3], lo: f32, hi: f32) -> Result<()> {
+    for (i, x) in v.iter().enumerate() {
+        range(&format!("{field}[{i}]"), *x, lo, hi)?;
+    }
+    Ok(())
+}
+
+fn colour(field: &str, v: [f32; 3]) -> Result<()> {
+    vec3_range(field, v, 0.0, 1.0)
+}
+
+fn ordered(field: &str, v: [f32; 2], lo: f32, hi: f32) -> Result<()> {
+    range(&format!("{field}[0]"), v[0], lo, hi)?;
+    range(&format!("{field}[1]"), v[1], lo, hi)?;
+    if v[0] > v[1] {
+        bail!("field `{field}` = {v:?} must be ordered [low, high]");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_scene_is_valid() {
+        let s = SceneSpec::from_toml_str(DEFAULT_SCENE_TOML, DEFAULT_SCENE_NAME).unwrap();
+        assert_eq!(s.task.max_steps, 50);
+        assert_eq!((s.camera.width, s.camera.height), (64, 32));
+    }
+
+    #[test]
+    fn out_of_range_names_field_and_range() {
+        let text = DEFAULT_SCENE_TOML.replace("radius = 0.03", "radius = -1.0");
+        let err = SceneSpec::from_toml_str(&text, "x.toml").unwrap_err().to_string();
+        assert!(err.contains("x.toml"), "{err}");
+        assert!(err.contains("glass.radius"), "{err}");
+        assert!(err.contains("[0.005, 0.2]"), "{err}");
+    }
+}
