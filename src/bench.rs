@@ -14,8 +14,13 @@ use crate::sim::VecEnv;
 
 /// Agent steps/s of a VecEnv of `envs` worlds on `threads` threads under the random policy,
 /// and how an agent step compares with the rapier steps inside it.
-pub fn physics(scene: &SceneSpec, envs: usize, threads: usize, seconds: f64, seed: u64)
-    -> anyhow::Result<serde_json::Value> {
+pub fn physics(
+    scene: &SceneSpec,
+    envs: usize,
+    threads: usize,
+    seconds: f64,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
     let mut env = VecEnv::new(scene, envs, seed, threads)?;
     let mut policy = BaselinePolicy::parse("random", envs, seed)?;
     let (mut actions, mut outs) = (Vec::new(), Vec::new());
@@ -39,7 +44,11 @@ pub fn physics(scene: &SceneSpec, envs: usize, threads: usize, seconds: f64, see
         agent_steps += envs as u64;
     }
     let physics_steps: u64 = env.worlds().iter().map(|w| w.physics_steps).sum::<u64>() - steps0;
-    let rapier_s: f64 = env.worlds().iter().map(|w| w.physics_nanos as f64 * 1e-9).sum();
+    let rapier_s: f64 = env
+        .worlds()
+        .iter()
+        .map(|w| w.physics_nanos as f64 * 1e-9)
+        .sum();
     // Work per thread: the stepping wall time times the threads that shared it.
     let agent_thread_s = stepping * threads as f64;
     Ok(json!({
@@ -57,8 +66,13 @@ pub fn physics(scene: &SceneSpec, envs: usize, threads: usize, seconds: f64, see
 }
 
 /// Frames/s of the CPU renderer over `envs` environments on `threads` threads.
-pub fn render_cpu(scene: &SceneSpec, envs: usize, threads: usize, seconds: f64, seed: u64)
-    -> anyhow::Result<serde_json::Value> {
+pub fn render_cpu(
+    scene: &SceneSpec,
+    envs: usize,
+    threads: usize,
+    seconds: f64,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
     let mut env = VecEnv::new(scene, envs, seed, threads)?;
     let mut policy = BaselinePolicy::parse("random", envs, seed)?;
     let (mut actions, mut outs) = (Vec::new(), Vec::new());

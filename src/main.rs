@@ -12,7 +12,11 @@ use lagrasp::scene::SceneSpec;
 use lagrasp::sim::{GraspWorld, VecEnv};
 
 #[derive(Parser)]
-#[command(name = "lagrasp", version, about = "Deep ICAC + LA-Imagination: grasping from pixels")]
+#[command(
+    name = "lagrasp",
+    version,
+    about = "Deep ICAC + LA-Imagination: grasping from pixels"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -107,7 +111,14 @@ fn threads_or_all(t: usize) -> usize {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Render { common, envs, steps, episode, scale, out } => {
+        Cmd::Render {
+            common,
+            envs,
+            steps,
+            episode,
+            scale,
+            out,
+        } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let renderer = CpuRenderer::new(&scene);
             let mut frames = Vec::new();
@@ -134,7 +145,8 @@ fn main() -> Result<()> {
                 }
                 cols = 8;
             } else {
-                let mut env = VecEnv::new(&scene, envs, common.seed, threads_or_all(common.threads))?;
+                let mut env =
+                    VecEnv::new(&scene, envs, common.seed, threads_or_all(common.threads))?;
                 let mut policy = BaselinePolicy::parse("random", envs, common.seed)?;
                 let (mut actions, mut outs) = (Vec::new(), Vec::new());
                 for _ in 0..steps {
@@ -145,9 +157,19 @@ fn main() -> Result<()> {
                 cols = (envs as f64).sqrt().ceil() as usize;
             }
             save_grid_png(&frames, cols, scale.max(1), &out)?;
-            eprintln!("wrote {} frame(s) to {}", frames.len() / FRAME_LEN, out.display());
+            eprintln!(
+                "wrote {} frame(s) to {}",
+                frames.len() / FRAME_LEN,
+                out.display()
+            );
         }
-        Cmd::Eval { common, policy, episodes, envs, json } => {
+        Cmd::Eval {
+            common,
+            policy,
+            episodes,
+            envs,
+            json,
+        } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let mut pol = BaselinePolicy::parse(&policy, envs, common.seed)?;
             let t0 = std::time::Instant::now();
@@ -174,7 +196,15 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Cmd::Bench { what, scene, envs, threads, seconds, seed, json } => {
+        Cmd::Bench {
+            what,
+            scene,
+            envs,
+            threads,
+            seconds,
+            seed,
+            json,
+        } => {
             let scene = SceneSpec::load_or_default(scene.as_deref())?;
             for t in threads {
                 let t = threads_or_all(t);

@@ -220,11 +220,21 @@ impl SceneSpec {
 
         let p = &self.physics;
         range("physics.dt", p.dt, 1e-4, 0.05)?;
-        range("physics.steps_per_action", p.steps_per_action as f32, 1.0, 1000.0)?;
+        range(
+            "physics.steps_per_action",
+            p.steps_per_action as f32,
+            1.0,
+            1000.0,
+        )?;
         range("physics.close_steps", p.close_steps as f32, 1.0, 1000.0)?;
         range("physics.check_steps", p.check_steps as f32, 1.0, 1000.0)?;
         range("physics.release_steps", p.release_steps as f32, 1.0, 1000.0)?;
-        range("physics.solver_iterations", p.solver_iterations as f32, 1.0, 64.0)?;
+        range(
+            "physics.solver_iterations",
+            p.solver_iterations as f32,
+            1.0,
+            64.0,
+        )?;
         range("physics.length_unit", p.length_unit, 1e-3, 10.0)?;
         range("physics.gravity", p.gravity, -100.0, 0.0)?;
 
@@ -246,7 +256,12 @@ impl SceneSpec {
         let a = &self.arm;
         vec3_range("arm.shoulder", a.shoulder, -10.0, 10.0)?;
         ordered("arm.limits_deg", a.limits_deg, -180.0, 180.0)?;
-        range("arm.start_deg", a.start_deg, a.limits_deg[0], a.limits_deg[1])?;
+        range(
+            "arm.start_deg",
+            a.start_deg,
+            a.limits_deg[0],
+            a.limits_deg[1],
+        )?;
         range("arm.max_step_deg", a.max_step_deg, 0.1, 90.0)?;
         range("arm.link_radius", a.link_radius, 1e-3, 0.2)?;
         range("arm.link_mass", a.link_mass, 1e-3, 100.0)?;
@@ -256,8 +271,18 @@ impl SceneSpec {
         colour("arm.colour", a.colour)?;
         range("arm.pedestal_radius", a.pedestal_radius, 1e-3, 0.5)?;
         colour("arm.pedestal_colour", a.pedestal_colour)?;
-        range("glass.spawn_deg[0]", g.spawn_deg[0], a.limits_deg[0], a.limits_deg[1])?;
-        range("glass.spawn_deg[1]", g.spawn_deg[1], a.limits_deg[0], a.limits_deg[1])?;
+        range(
+            "glass.spawn_deg[0]",
+            g.spawn_deg[0],
+            a.limits_deg[0],
+            a.limits_deg[1],
+        )?;
+        range(
+            "glass.spawn_deg[1]",
+            g.spawn_deg[1],
+            a.limits_deg[0],
+            a.limits_deg[1],
+        )?;
 
         let h = &self.hand;
         range("hand.reach", h.reach, 0.05, 2.0)?;
@@ -287,10 +312,16 @@ impl SceneSpec {
         range("camera.fov_y_deg", c.fov_y_deg, 5.0, 150.0)?;
         // §V: the only input is a 64x32 frame; the learner's layers are sized for it.
         if c.width != 64 {
-            bail!("field `camera.width` = {} is not allowed: must be 64 (§V)", c.width);
+            bail!(
+                "field `camera.width` = {} is not allowed: must be 64 (§V)",
+                c.width
+            );
         }
         if c.height != 32 {
-            bail!("field `camera.height` = {} is not allowed: must be 32 (§V)", c.height);
+            bail!(
+                "field `camera.height` = {} is not allowed: must be 32 (§V)",
+                c.height
+            );
         }
         let fwd = glam::Vec3::from(c.target) - glam::Vec3::from(c.eye);
         if fwd.length() < 1e-3 {
@@ -353,7 +384,9 @@ mod tests {
     #[test]
     fn out_of_range_names_field_and_range() {
         let text = DEFAULT_SCENE_TOML.replace("radius = 0.03", "radius = -1.0");
-        let err = SceneSpec::from_toml_str(&text, "x.toml").unwrap_err().to_string();
+        let err = SceneSpec::from_toml_str(&text, "x.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("x.toml"), "{err}");
         assert!(err.contains("glass.radius"), "{err}");
         assert!(err.contains("[0.005, 0.2]"), "{err}");

@@ -74,13 +74,20 @@ impl CpuRenderer {
     pub fn render_batch(&self, prims: &[Primitive], per_env: usize, out: &mut [u8]) {
         assert!(per_env > 0 && prims.len() % per_env == 0);
         let n = prims.len() / per_env;
-        assert_eq!(out.len(), n * FRAME_LEN, "output buffer must be [N, 3, 32, 64]");
+        assert_eq!(
+            out.len(),
+            n * FRAME_LEN,
+            "output buffer must be [N, 3, 32, 64]"
+        );
         let chunk = n.div_ceil(rayon::current_num_threads().max(1)).max(1);
         out.par_chunks_mut(chunk * FRAME_LEN)
             .zip(prims.par_chunks(chunk * per_env))
             .for_each(|(frames, prims)| {
                 let mut s = Scratch::new();
-                for (f, p) in frames.chunks_exact_mut(FRAME_LEN).zip(prims.chunks(per_env)) {
+                for (f, p) in frames
+                    .chunks_exact_mut(FRAME_LEN)
+                    .zip(prims.chunks(per_env))
+                {
                     self.render_into(p, f, &mut s);
                 }
             });
@@ -93,7 +100,11 @@ impl CpuRenderer {
         let eye = self.camera.eye;
         for (k, p) in prims.iter().enumerate() {
             let [x0, x1, y0, y1] = self.camera.screen_rect(p);
-            let (ax, ay, az) = (Vec3::from(p.axis_x), Vec3::from(p.axis_y), Vec3::from(p.axis_z));
+            let (ax, ay, az) = (
+                Vec3::from(p.axis_x),
+                Vec3::from(p.axis_y),
+                Vec3::from(p.axis_z),
+            );
             let rel = eye - Vec3::from(p.center);
             // The ray origin in the primitive's frame is the same for every pixel.
             let o = Vec3::new(ax.dot(rel), ay.dot(rel), az.dot(rel));

@@ -219,11 +219,7 @@ pub fn save_grid_png(
         for y in 0..FRAME_H * scale {
             for x in 0..FRAME_W * scale {
                 let i = (y / scale) * FRAME_W + x / scale;
-                let px = [
-                    f[i],
-                    f[FRAME_W * FRAME_H + i],
-                    f[2 * FRAME_W * FRAME_H + i],
-                ];
+                let px = [f[i], f[FRAME_W * FRAME_H + i], f[2 * FRAME_W * FRAME_H + i]];
                 img.put_pixel((ox + x) as u32, (oy + y) as u32, image::Rgb(px));
             }
         }

@@ -107,7 +107,11 @@ impl VecEnv {
     /// ending transition (reward, `done`, `terminal`, success/topple) and starts a new episode
     /// in the same call, so [`Self::primitives`] shows the new episode's first state.
     pub fn step(&mut self, actions: &[[f32; 2]], out: &mut Vec<StepOutcome>) {
-        assert_eq!(actions.len(), self.worlds.len(), "one action per environment");
+        assert_eq!(
+            actions.len(),
+            self.worlds.len(),
+            "one action per environment"
+        );
         out.clear();
         out.resize(self.worlds.len(), StepOutcome::default());
         let chunk = self.chunk();

@@ -209,8 +209,8 @@ impl GraspWorld {
         let steps_before = self.physics_steps;
         let mut out = StepOutcome::default();
 
-        let target = (self.shoulder_target + (sc.arm.max_step_deg * a_shoulder).to_radians())
-            .clamp(lo, hi);
+        let target =
+            (self.shoulder_target + (sc.arm.max_step_deg * a_shoulder).to_radians()).clamp(lo, hi);
         let moved = target - self.shoulder_target;
         if moved != 0.0 {
             self.last_move_sign = moved.signum();
@@ -226,8 +226,7 @@ impl GraspWorld {
                 CheckDirection::OppositeLastMove => self.last_move_sign,
                 CheckDirection::TowardStart => (target - sc.arm.start_deg.to_radians()).signum(),
             };
-            let check = (target - back * sc.task.check_rotation_deg.to_radians())
-                .clamp(lo, hi);
+            let check = (target - back * sc.task.check_rotation_deg.to_radians()).clamp(lo, hi);
             self.set_shoulder_target(check);
             self.run(sc.physics.check_steps, Phase::Check);
             if !self.glass_toppled()
@@ -301,7 +300,14 @@ impl GraspWorld {
                 -s * h.open_deg.to_radians()
             };
             let j = self.parts.finger_joints[i];
-            set_motor(&mut self.phys, j, q, h.motor_stiffness, h.motor_damping, h.motor_max_force);
+            set_motor(
+                &mut self.phys,
+                j,
+                q,
+                h.motor_stiffness,
+                h.motor_damping,
+                h.motor_max_force,
+            );
         }
     }
 
@@ -383,9 +389,18 @@ impl GraspWorld {
 /// Draws the glass's spawn angle [deg] and distance from the shoulder axis.
 fn draw_glass(scene: &SceneSpec, rng: &mut Pcg64) -> (f32, f32) {
     let [lo, hi] = scene.glass.spawn_deg;
-    let deg = if hi > lo { rng.random_range(lo..hi) } else { lo };
+    let deg = if hi > lo {
+        rng.random_range(lo..hi)
+    } else {
+        lo
+    };
     let j = scene.glass.spawn_radius_jitter;
-    let r = scene.hand.reach + if j > 0.0 { rng.random_range(-j..j) } else { 0.0 };
+    let r = scene.hand.reach
+        + if j > 0.0 {
+            rng.random_range(-j..j)
+        } else {
+            0.0
+        };
     (deg, r)
 }
 
@@ -411,20 +426,30 @@ fn build(sc: &SceneSpec, glass_deg: f32, radius: f32) -> (PhysicsWorld, Parts) {
 
     // Table: a fixed box whose top is the plane the glass stands on.
     let tb = &sc.table;
-    let table = w.bodies.insert(RigidBodyBuilder::fixed().translation(tb.center.into()));
+    let table = w
+        .bodies
+        .insert(RigidBodyBuilder::fixed().translation(tb.center.into()));
     let he = Vec3::from(tb.half_extents);
     w.colliders.insert_with_parent(
         ColliderBuilder::cuboid(he.x, he.y, he.z).friction(tb.friction),
         table,
         &mut w.bodies,
     );
-    shapes.push(Shape { body: table, local: id, kind: KIND_BOX, half: he, colour: tb.colour });
+    shapes.push(Shape {
+        body: table,
+        local: id,
+        kind: KIND_BOX,
+        half: he,
+        colour: tb.colour,
+    });
 
     // Pedestal: the fixed root of the arm's multibody, a column from the table to the shoulder.
     let a = &sc.arm;
     let shoulder = Vec3::from(a.shoulder);
     let table_top = tb.center[1] + tb.half_extents[1];
-    let base = w.bodies.insert(RigidBodyBuilder::fixed().translation(shoulder));
+    let base = w
+        .bodies
+        .insert(RigidBodyBuilder::fixed().translation(shoulder));
     let col_h = 0.5 * (shoulder.y - table_top + a.link_radius).max(1e-3);
     let col_local = Pose::from_translation(Vec3::new(0.0, a.link_radius - col_h, 0.0));
     w.colliders.insert_with_parent(
@@ -452,7 +477,10 @@ fn build(sc: &SceneSpec, glass_deg: f32, radius: f32) -> (PhysicsWorld, Parts) {
             .translation(shoulder)
             .can_sleep(false),
     );
-    let (x0, x1) = (a.pedestal_radius, (h.reach - palm_he.x).max(a.pedestal_radius + 1e-3));
+    let (x0, x1) = (
+        a.pedestal_radius,
+        (h.reach - palm_he.x).max(a.pedestal_radius + 1e-3),
+    );
     let link_local = Pose::from_parts(
         Vec3::new(0.5 * (x0 + x1), 0.0, palm_z),
         Quat::from_rotation_z(-std::f32::consts::FRAC_PI_2),
@@ -500,8 +528,18 @@ fn build(sc: &SceneSpec, glass_deg: f32, radius: f32) -> (PhysicsWorld, Parts) {
     let hinge_z = g.radius + h.palm_gap;
     let fingers = [
         (h.reach - h.finger_spread, 0.0, -1.0, h.thumb_colour),
-        (h.reach + h.finger_spread, h.index_heights[0], 1.0, h.index_colour),
-        (h.reach + h.finger_spread, h.index_heights[1], 1.0, h.index_colour),
+        (
+            h.reach + h.finger_spread,
+            h.index_heights[0],
+            1.0,
+            h.index_colour,
+        ),
+        (
+            h.reach + h.finger_spread,
+            h.index_heights[1],
+            1.0,
+            h.index_colour,
+        ),
     ];
     let start = Quat::from_rotation_y(a.start_deg.to_radians());
     let finger_local = Pose::from_parts(
@@ -614,7 +652,11 @@ fn build(sc: &SceneSpec, glass_deg: f32, radius: f32) -> (PhysicsWorld, Parts) {
         glass_collider,
         shoulder_joint,
         finger_joints: [finger_joints[0], finger_joints[1], finger_joints[2]],
-        finger_colliders: [finger_colliders[0], finger_colliders[1], finger_colliders[2]],
+        finger_colliders: [
+            finger_colliders[0],
+            finger_colliders[1],
+            finger_colliders[2],
+        ],
         finger_close_sign,
         shapes,
     };
