@@ -19,7 +19,7 @@ fn bench(c: &mut Criterion) {
     c.bench_function("agent_step (move, no grasp attempt)", |b| {
         b.iter(|| {
             k += 1;
-            let a = if (k / 3) % 2 == 0 { 0.5 } else { -0.5 };
+            let a = if (k / 3).is_multiple_of(2) { 0.5 } else { -0.5 };
             let o = w.step([a, -1.0]);
             if o.done {
                 w.reset();

@@ -122,8 +122,7 @@ fn main() -> Result<()> {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let renderer = CpuRenderer::new(&scene);
             let mut frames = Vec::new();
-            let cols;
-            if episode {
+            let cols = if episode {
                 let mut w = GraspWorld::new(std::sync::Arc::new(scene.clone()), common.seed);
                 let mut prims = vec![Default::default(); w.primitive_count()];
                 let mut frame = vec![0u8; FRAME_LEN];
@@ -143,7 +142,7 @@ fn main() -> Result<()> {
                         break;
                     }
                 }
-                cols = 8;
+                8
             } else {
                 let mut env =
                     VecEnv::new(&scene, envs, common.seed, threads_or_all(common.threads))?;
@@ -154,8 +153,8 @@ fn main() -> Result<()> {
                     env.step(&actions, &mut outs);
                 }
                 env.render_cpu(&renderer, &mut frames);
-                cols = (envs as f64).sqrt().ceil() as usize;
-            }
+                (envs as f64).sqrt().ceil() as usize
+            };
             save_grid_png(&frames, cols, scale.max(1), &out)?;
             eprintln!(
                 "wrote {} frame(s) to {}",

@@ -72,7 +72,7 @@ impl CpuRenderer {
     /// Renders `prims.len() / per_env` environments, `per_env` primitives each, into the
     /// `[N, 3, H, W]` buffer `out`, in parallel over environments on the current rayon pool.
     pub fn render_batch(&self, prims: &[Primitive], per_env: usize, out: &mut [u8]) {
-        assert!(per_env > 0 && prims.len() % per_env == 0);
+        assert!(per_env > 0 && prims.len().is_multiple_of(per_env));
         let n = prims.len() / per_env;
         assert_eq!(
             out.len(),
