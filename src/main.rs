@@ -5,6 +5,10 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+/// rapier allocates inside every step; glibc malloc serialises the worker threads there.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use lagrasp::eval::{run_episodes, EvalSummary};
 use lagrasp::policy::{scripted_action, BaselinePolicy};
 use lagrasp::render::{cpu::CpuRenderer, save_grid_png, FRAME_LEN};
