@@ -99,10 +99,10 @@ impl VecEnv {
         &self.final_prims
     }
 
-    /// Worlds per rayon task: contiguous runs, four per thread, so work stealing evens out
+    /// Worlds per rayon task: contiguous runs, eight per thread, so work stealing evens out
     /// episodes of unequal cost (a grasp attempt runs ~3x the physics of a plain move).
     fn chunk(&self) -> usize {
-        self.worlds.len().div_ceil(4 * self.threads()).max(1)
+        self.worlds.len().div_ceil(8 * self.threads()).max(1)
     }
 
     /// Steps every environment with its action; an environment whose episode ends reports the
