@@ -21,14 +21,8 @@ pub fn physics(
     seconds: f64,
     seed: u64,
 ) -> anyhow::Result<serde_json::Value> {
-    let mut env = VecEnv::new(scene, envs, seed, threads)?;
-    let mut policy = BaselinePolicy::parse("random", envs, seed)?;
+    let (mut env, mut policy) = warmed_env(scene, envs, threads, seed, 10)?;
     let (mut actions, mut outs) = (Vec::new(), Vec::new());
-    // Warm-up: caches, allocations, and a mix of episode phases.
-    for _ in 0..10 {
-        policy.act(&env, &mut actions);
-        env.step(&actions, &mut outs);
-    }
     for w in env.worlds_mut() {
         w.profile = true;
         w.physics_nanos = 0;
@@ -73,13 +67,7 @@ pub fn render_cpu(
     seconds: f64,
     seed: u64,
 ) -> anyhow::Result<serde_json::Value> {
-    let mut env = VecEnv::new(scene, envs, seed, threads)?;
-    let mut policy = BaselinePolicy::parse("random", envs, seed)?;
-    let (mut actions, mut outs) = (Vec::new(), Vec::new());
-    for _ in 0..3 {
-        policy.act(&env, &mut actions);
-        env.step(&actions, &mut outs);
-    }
+    let (env, _) = warmed_env(scene, envs, threads, seed, 3)?;
     let renderer = CpuRenderer::new(scene);
     let mut frames = Vec::new();
     env.render_cpu(&renderer, &mut frames);
@@ -94,4 +82,23 @@ pub fn render_cpu(
         "threads": threads,
         "per_s": n as f64 / t0.elapsed().as_secs_f64(),
     }))
+}
+
+/// A VecEnv of `envs` worlds and its random policy, after `steps` random steps (warm caches,
+/// allocations, and a mix of episode phases).
+fn warmed_env(
+    scene: &SceneSpec,
+    envs: usize,
+    threads: usize,
+    seed: u64,
+    steps: usize,
+) -> anyhow::Result<(VecEnv, BaselinePolicy)> {
+    let mut env = VecEnv::new(scene, envs, seed, threads)?;
+    let mut policy = BaselinePolicy::parse("random", envs, seed)?;
+    let (mut actions, mut outs) = (Vec::new(), Vec::new());
+    for _ in 0..steps {
+        policy.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+    }
+    Ok((env, policy))
 }
