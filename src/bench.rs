@@ -84,6 +84,45 @@ pub fn render_cpu(
     }))
 }
 
+/// Frames/s of the GPU batch renderer over `envs` environments: one line with upload + dispatch
+/// (frames stay on the GPU; each iteration waits for the GPU to finish), one with readback too.
+pub fn render_gpu(
+    scene: &SceneSpec,
+    ctx: std::sync::Arc<crate::gpu::GpuContext>,
+    envs: usize,
+    seconds: f64,
+    seed: u64,
+) -> anyhow::Result<Vec<serde_json::Value>> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (env, _) = warmed_env(scene, envs, threads, seed, 3)?;
+    let mut r = crate::render::gpu::GpuRenderer::new(ctx.clone(), scene)?;
+    let (prims, per) = (env.primitives(), env.primitives_per_env());
+    let mut frames = Vec::new();
+    r.render_batch(prims, per, &mut frames)?; // compile, allocate, warm up
+    let mut lines = Vec::new();
+    for readback in [false, true] {
+        let (mut n, t0) = (0u64, Instant::now());
+        while t0.elapsed().as_secs_f64() < seconds || n == 0 {
+            if readback {
+                r.render_batch(prims, per, &mut frames)?;
+            } else {
+                r.render(prims, per)?;
+                ctx.wait()?;
+            }
+            n += envs as u64;
+        }
+        lines.push(json!({
+            "name": if readback { "render-gpu-readback" } else { "render-gpu" },
+            "envs": envs,
+            "threads": 1,
+            "per_s": n as f64 / t0.elapsed().as_secs_f64(),
+            "adapter": ctx.info.name,
+            "software_adapter": ctx.is_software(),
+        }));
+    }
+    Ok(lines)
+}
+
 /// A VecEnv of `envs` worlds and its random policy, after `steps` random steps (warm caches,
 /// allocations, and a mix of episode phases).
 fn warmed_env(

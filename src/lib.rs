@@ -2,8 +2,10 @@
 //!
 //! See `ARCHITECTURE.md` for the map of modules and the data flow of one training step.
 
+pub mod agent;
 pub mod bench;
 pub mod eval;
+pub mod gpu;
 pub mod policy;
 pub mod render;
 pub mod scene;

@@ -10,8 +10,9 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use lagrasp::eval::{run_episodes, EvalSummary};
+use lagrasp::gpu::{ComputeDevice, DeviceChoice};
 use lagrasp::policy::{scripted_action, BaselinePolicy};
-use lagrasp::render::{cpu::CpuRenderer, save_grid_png, FRAME_LEN};
+use lagrasp::render::{save_grid_png, Renderer, FRAME_LEN};
 use lagrasp::scene::SceneSpec;
 use lagrasp::sim::{GraspWorld, VecEnv};
 
@@ -39,12 +40,37 @@ struct Common {
     threads: usize,
 }
 
+/// Where the computation runs (`lagrasp devices` lists the adapters).
+#[derive(Args, Clone)]
+struct DeviceArgs {
+    /// `auto` (a hardware GPU if there is one, else the CPU), `cpu`, or `gpu` (required).
+    #[arg(long, env = "LAGRASP_DEVICE", default_value = "auto")]
+    device: DeviceChoice,
+    /// Accept a software adapter (Mesa's llvmpipe) for `--device gpu`; it is slower than the CPU.
+    #[arg(long)]
+    allow_software_adapter: bool,
+}
+
+impl DeviceArgs {
+    fn resolve(&self) -> Result<ComputeDevice> {
+        ComputeDevice::resolve(self.device, self.allow_software_adapter)
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
+    /// List the GPU adapters wgpu finds, their key limits, and the path `--device auto` takes.
+    Devices {
+        /// One JSON object per adapter, then one for the choice.
+        #[arg(long)]
+        json: bool,
+    },
     /// Write the camera frames of N environments (or of one scripted episode) as a PNG.
     Render {
         #[command(flatten)]
         common: Common,
+        #[command(flatten)]
+        device: DeviceArgs,
         /// Environments in the grid.
         #[arg(long, default_value_t = 8)]
         envs: usize,
@@ -102,6 +128,9 @@ enum BenchKind {
     Physics,
     /// Frames/s of the CPU renderer.
     RenderCpu,
+    /// Frames/s of the GPU batch renderer (upload + one dispatch; with and without readback).
+    /// Runs on whatever adapter there is, software ones included (it says which).
+    RenderGpu,
 }
 
 fn threads_or_all(t: usize) -> usize {
@@ -115,8 +144,47 @@ fn threads_or_all(t: usize) -> usize {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Devices { json } => {
+            let adapters = lagrasp::gpu::list_adapters();
+            for a in &adapters {
+                if json {
+                    println!("{}", serde_json::to_string(a)?);
+                } else {
+                    println!(
+                        "{} ({}, {}, {}): {} storage buffers/stage, {} invocations/workgroup, \
+                         {} workgroups/dim, {} MiB storage binding",
+                        a.name,
+                        a.device_type,
+                        a.backend,
+                        if a.is_hardware() {
+                            "hardware"
+                        } else {
+                            "software"
+                        },
+                        a.max_storage_buffers_per_shader_stage,
+                        a.max_compute_invocations_per_workgroup,
+                        a.max_compute_workgroups_per_dimension,
+                        a.max_storage_buffer_binding_size >> 20
+                    );
+                }
+            }
+            let auto = adapters.iter().find(|a| a.is_hardware());
+            let pick = auto.map_or("cpu".to_string(), |a| format!("gpu ({})", a.name));
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({ "adapters": adapters.len(), "auto": pick })
+                );
+            } else {
+                if adapters.is_empty() {
+                    println!("no GPU adapter found");
+                }
+                println!("--device auto picks: {pick}");
+            }
+        }
         Cmd::Render {
             common,
+            device,
             envs,
             steps,
             episode,
@@ -124,20 +192,22 @@ fn main() -> Result<()> {
             out,
         } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
-            let renderer = CpuRenderer::new(&scene);
+            let dev = device.resolve()?;
+            let mut renderer = Renderer::new(&dev, &scene)?;
             let mut frames = Vec::new();
             let cols = if episode {
                 let mut w = GraspWorld::new(std::sync::Arc::new(scene.clone()), common.seed);
                 let mut prims = vec![Default::default(); w.primitive_count()];
-                let mut frame = vec![0u8; FRAME_LEN];
+                let per = prims.len();
+                let mut frame = Vec::new();
                 loop {
                     w.primitives(&mut prims);
-                    renderer.render_frame(&prims, &mut frame);
+                    renderer.render_batch(&prims, per, &mut frame)?;
                     frames.extend_from_slice(&frame);
                     let o = w.step(scripted_action(&w.privileged(), scene.arm.max_step_deg));
                     if o.done {
                         w.primitives(&mut prims);
-                        renderer.render_frame(&prims, &mut frame);
+                        renderer.render_batch(&prims, per, &mut frame)?;
                         frames.extend_from_slice(&frame);
                         eprintln!(
                             "scripted episode: {} steps, return {}, success {}, toppled {}",
@@ -156,14 +226,15 @@ fn main() -> Result<()> {
                     policy.act(&env, &mut actions);
                     env.step(&actions, &mut outs);
                 }
-                env.render_cpu(&renderer, &mut frames);
+                env.render(&mut renderer, &mut frames)?;
                 (envs as f64).sqrt().ceil() as usize
             };
             save_grid_png(&frames, cols, scale.max(1), &out)?;
             eprintln!(
-                "wrote {} frame(s) to {}",
+                "wrote {} frame(s) to {} ({} renderer)",
                 frames.len() / FRAME_LEN,
-                out.display()
+                out.display(),
+                renderer.kind()
             );
         }
         Cmd::Eval {
@@ -209,6 +280,25 @@ fn main() -> Result<()> {
             json,
         } => {
             let scene = SceneSpec::load_or_default(scene.as_deref())?;
+            if let BenchKind::RenderGpu = what {
+                let ctx = lagrasp::gpu::GpuContext::shared(true)?;
+                if ctx.is_software() {
+                    eprintln!(
+                        "bench render-gpu: `{}` is a software adapter: correctness, not speed",
+                        ctx.info.name
+                    );
+                }
+                for v in lagrasp::bench::render_gpu(&scene, ctx, envs, seconds, seed)
+                    .context("benchmark failed")?
+                {
+                    if json {
+                        println!("{v}");
+                    } else {
+                        println!("{}", serde_json::to_string_pretty(&v)?);
+                    }
+                }
+                return Ok(());
+            }
             for t in threads {
                 let t = threads_or_all(t);
                 let v = match what {
@@ -216,6 +306,7 @@ fn main() -> Result<()> {
                     BenchKind::RenderCpu => {
                         lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)
                     }
+                    BenchKind::RenderGpu => unreachable!("handled above"),
                 }
                 .context("benchmark failed")?;
                 if json {

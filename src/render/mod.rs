@@ -1,19 +1,66 @@
 //! The camera: turning each environment's primitives into a 64x32 RGB frame.
 //!
 //! Architecture Invariant: `render` knows nothing of rapier. It takes flat arrays of plain-data
-//! [`Primitive`]s (pose, shape, colour), so the same math runs on the CPU ([`cpu`]) and, later,
-//! in a WGSL compute shader.
+//! [`Primitive`]s (pose, shape, colour), so the same math runs on the CPU ([`cpu`]) and in one
+//! WGSL compute dispatch for all environments ([`gpu`], `shaders/render.wgsl`). [`Renderer`] is
+//! whichever of the two the device choice gives.
 //!
 //! Frame layout: one frame is `[3, 32, 64]` u8 (channel-major, row 0 at the top), values
 //! 0..=255; a batch of N frames is one contiguous `[N, 3, 32, 64]` u8 buffer. The learner scales
 //! to [0, 1] itself (PAPER-NOTES: pixels scaled to [0,1]); u8 keeps replay memory small.
 
 pub mod cpu;
+pub mod gpu;
 
 use bytemuck::{Pod, Zeroable};
 use glam::Vec3;
 
+use crate::gpu::ComputeDevice;
 use crate::scene::SceneSpec;
+
+/// The renderer the device choice gives: the CPU ray caster or the GPU batch renderer.
+pub enum Renderer {
+    Cpu(cpu::CpuRenderer),
+    Gpu(Box<gpu::GpuRenderer>),
+}
+
+impl Renderer {
+    /// The GPU renderer on a GPU device, else the CPU one.
+    pub fn new(device: &ComputeDevice, scene: &SceneSpec) -> anyhow::Result<Self> {
+        Ok(match device {
+            ComputeDevice::Cpu => Self::Cpu(cpu::CpuRenderer::new(scene)),
+            ComputeDevice::Gpu(ctx) => {
+                Self::Gpu(Box::new(gpu::GpuRenderer::new(ctx.clone(), scene)?))
+            }
+        })
+    }
+
+    /// Renders `prims.len() / per_env` environments into `out` (`[N, 3, 32, 64]` u8). The CPU
+    /// renderer runs on the current rayon pool; the GPU one renders in one dispatch and reads back.
+    pub fn render_batch(
+        &mut self,
+        prims: &[Primitive],
+        per_env: usize,
+        out: &mut Vec<u8>,
+    ) -> anyhow::Result<()> {
+        match self {
+            Self::Cpu(r) => {
+                out.resize(prims.len() / per_env.max(1) * FRAME_LEN, 0);
+                r.render_batch(prims, per_env, out);
+                Ok(())
+            }
+            Self::Gpu(r) => r.render_batch(prims, per_env, out),
+        }
+    }
+
+    /// `cpu` or `gpu`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Cpu(_) => "cpu",
+            Self::Gpu(_) => "gpu",
+        }
+    }
+}
 
 /// Frame width in pixels (§V: 64x32 RGB).
 pub const FRAME_W: usize = 64;

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 
 use super::world::{GraspWorld, StepOutcome};
-use crate::render::{cpu::CpuRenderer, Primitive, FRAME_LEN};
+use crate::render::{cpu::CpuRenderer, Primitive, Renderer, FRAME_LEN};
 use crate::scene::SceneSpec;
 
 /// The seed of environment `index` under master seed `master` (SplitMix64 of both).
@@ -182,6 +182,19 @@ impl VecEnv {
         out.resize(self.worlds.len() * FRAME_LEN, 0);
         self.pool
             .install(|| renderer.render_batch(&self.final_prims, self.per_env, out));
+    }
+
+    /// Renders the current frames of all environments through `renderer` (CPU: on this VecEnv's
+    /// pool; GPU: one dispatch) into `out` (`[N, 3, 32, 64]` u8).
+    pub fn render(&self, renderer: &mut Renderer, out: &mut Vec<u8>) -> anyhow::Result<()> {
+        self.pool
+            .install(|| renderer.render_batch(&self.prims, self.per_env, out))
+    }
+
+    /// Renders the final frames of the episodes that ended in the latest step through `renderer`.
+    pub fn render_final(&self, renderer: &mut Renderer, out: &mut Vec<u8>) -> anyhow::Result<()> {
+        self.pool
+            .install(|| renderer.render_batch(&self.final_prims, self.per_env, out))
     }
 
     /// Runs `f` on this VecEnv's thread pool.

@@ -1,0 +1,348 @@
+//! The one GPU context of the program, and the choice between the GPU and the CPU path.
+//!
+//! A headless wgpu context (no window, no surface) is created at most once per process
+//! ([`GpuContext::shared`]) and handed to everything that runs on the GPU: the batch renderer
+//! (`render::gpu`), the local-model evaluator, and burn's wgpu backend (the learner gets the
+//! same instance, adapter, device and queue through burn's `WgpuSetup`; see
+//! [`GpuContext::burn_setup`]). One device, one queue.
+//!
+//! Device choice (`--device`, `LAGRASP_DEVICE`):
+//! - `auto`: a hardware adapter if there is one, else the CPU path (said once on stderr);
+//! - `gpu`: an adapter is required; a software adapter (Mesa's llvmpipe/lavapipe,
+//!   `DeviceType::Cpu`) only with `--allow-software-adapter`, since it is slower than our CPU path;
+//! - `cpu`: no wgpu at all.
+
+use std::fmt;
+use std::str::FromStr;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use anyhow::{anyhow, bail, Result};
+
+/// `--device`: which path computes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// A hardware adapter if present, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU path; wgpu is never touched.
+    Cpu,
+    /// A wgpu adapter, required.
+    Gpu,
+}
+
+impl FromStr for DeviceChoice {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "cpu" => Ok(Self::Cpu),
+            "gpu" => Ok(Self::Gpu),
+            other => bail!("unknown device `{other}`: expected one of auto, cpu, gpu"),
+        }
+    }
+}
+
+impl fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Auto => "auto",
+            Self::Cpu => "cpu",
+            Self::Gpu => "gpu",
+        })
+    }
+}
+
+/// Where the computation runs, once the choice is resolved.
+#[derive(Clone)]
+pub enum ComputeDevice {
+    Cpu,
+    Gpu(Arc<GpuContext>),
+}
+
+impl ComputeDevice {
+    /// Resolves a device choice: creates (or reuses) the shared GPU context when one is needed.
+    pub fn resolve(choice: DeviceChoice, allow_software: bool) -> Result<Self> {
+        match choice {
+            DeviceChoice::Cpu => Ok(Self::Cpu),
+            DeviceChoice::Gpu => Ok(Self::Gpu(GpuContext::shared(allow_software)?)),
+            DeviceChoice::Auto => {
+                let adapters = list_adapters();
+                if adapters.iter().any(|a| a.is_hardware()) {
+                    Ok(Self::Gpu(GpuContext::shared(false)?))
+                } else {
+                    static SAID: OnceLock<()> = OnceLock::new();
+                    SAID.get_or_init(|| {
+                        let why = if adapters.is_empty() {
+                            "no GPU adapter found".to_string()
+                        } else {
+                            format!(
+                                "only software adapters found ({})",
+                                adapters
+                                    .iter()
+                                    .map(|a| a.name.as_str())
+                                    .collect::<Vec<_>>()
+                                    .join(", ")
+                            )
+                        };
+                        eprintln!("lagrasp: --device auto: {why}; using the CPU path");
+                    });
+                    Ok(Self::Cpu)
+                }
+            }
+        }
+    }
+
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, Self::Gpu(_))
+    }
+
+    /// `cpu`, or the adapter's name.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Cpu => "cpu".into(),
+            Self::Gpu(c) => format!("gpu ({}, {:?})", c.info.name, c.info.backend),
+        }
+    }
+}
+
+/// What `lagrasp devices` prints about one adapter.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterSummary {
+    pub name: String,
+    pub device_type: String,
+    pub backend: String,
+    pub driver: String,
+    pub max_storage_buffers_per_shader_stage: u32,
+    pub max_compute_invocations_per_workgroup: u32,
+    pub max_compute_workgroups_per_dimension: u32,
+    pub max_storage_buffer_binding_size: u64,
+    pub max_buffer_size: u64,
+    software: bool,
+}
+
+impl AdapterSummary {
+    fn new(a: &wgpu::Adapter) -> Self {
+        let (info, l) = (a.get_info(), a.limits());
+        Self {
+            software: info.device_type == wgpu::DeviceType::Cpu,
+            name: info.name,
+            device_type: format!("{:?}", info.device_type),
+            backend: format!("{:?}", info.backend),
+            driver: format!("{} {}", info.driver, info.driver_info),
+            max_storage_buffers_per_shader_stage: l.max_storage_buffers_per_shader_stage,
+            max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
+            max_compute_workgroups_per_dimension: l.max_compute_workgroups_per_dimension,
+            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size as u64,
+            max_buffer_size: l.max_buffer_size,
+        }
+    }
+
+    /// A real GPU (not a CPU-emulated adapter such as llvmpipe).
+    pub fn is_hardware(&self) -> bool {
+        !self.software
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+/// Every adapter wgpu finds on this machine (all backends).
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()))
+        .iter()
+        .map(AdapterSummary::new)
+        .collect()
+}
+
+/// Ranks adapters: discrete > integrated > virtual > other > software.
+fn rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 4,
+        wgpu::DeviceType::IntegratedGpu => 3,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 1,
+        wgpu::DeviceType::Cpu => 0,
+    }
+}
+
+/// The program's one wgpu device and queue.
+pub struct GpuContext {
+    pub instance: wgpu::Instance,
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+}
+
+impl fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "GpuContext({}, {:?})", self.info.name, self.info.backend)
+    }
+}
+
+impl GpuContext {
+    /// The process-wide context, created on first use. The first call decides whether a software
+    /// adapter is acceptable; a later call that refuses software adapters gets an error if the
+    /// context lives on one. (Lavapipe also leaks when many devices are made in one process:
+    /// one device per process is the rule; STACK.md.)
+    pub fn shared(allow_software: bool) -> Result<Arc<Self>> {
+        static CTX: Mutex<Option<Arc<GpuContext>>> = Mutex::new(None);
+        let mut slot = CTX
+            .lock()
+            .map_err(|_| anyhow!("GPU context lock poisoned"))?;
+        if let Some(c) = slot.as_ref() {
+            if c.is_software() && !allow_software {
+                bail!(
+                    "the GPU context runs on the software adapter `{}`; pass \
+                     --allow-software-adapter to use it",
+                    c.info.name
+                );
+            }
+            return Ok(c.clone());
+        }
+        let c = Arc::new(Self::create(allow_software)?);
+        *slot = Some(c.clone());
+        Ok(c)
+    }
+
+    fn create(allow_software: bool) -> Result<Self> {
+        let instance = instance();
+        let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        if adapters.is_empty() {
+            bail!(
+                "--device gpu: no GPU adapter found (on Debian, `apt-get install \
+                 mesa-vulkan-drivers libvulkan1` gives a software one)"
+            );
+        }
+        adapters.sort_by_key(|a| std::cmp::Reverse(rank(a.get_info().device_type)));
+        let adapter = adapters.swap_remove(0);
+        let info = adapter.get_info();
+        if info.device_type == wgpu::DeviceType::Cpu && !allow_software {
+            bail!(
+                "--device gpu: only the software adapter `{}` was found; it is slower than the \
+                 CPU path, so it is used only with --allow-software-adapter",
+                info.name
+            );
+        }
+        // The device burn itself would request (cubecl-wgpu's `try_request_device`): every
+        // adapter feature but MAPPABLE_PRIMARY_BUFFERS, and the adapter's own limits, so burn can
+        // be handed this device.
+        let (device, queue) = pollster::block_on(
+            adapter.request_device(&wgpu::DeviceDescriptor {
+                label: Some("lagrasp"),
+                required_features: adapter
+                    .features()
+                    .difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
+                required_limits: adapter.limits(),
+                experimental_features: wgpu::ExperimentalFeatures::default(),
+                memory_hints: wgpu::MemoryHints::MemoryUsage,
+                trace: wgpu::Trace::Off,
+            }),
+        )
+        .map_err(|e| anyhow!("cannot open the GPU device `{}`: {e}", info.name))?;
+        Ok(Self {
+            instance,
+            adapter,
+            device,
+            queue,
+            info,
+        })
+    }
+
+    /// Whether this context runs on a CPU-emulated adapter (llvmpipe).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// Checks the limits a pipeline needs against this device; the error names the limit.
+    pub fn require(&self, needs: &[(&str, u64)]) -> Result<()> {
+        check_limits(&self.device.limits(), needs)
+    }
+
+    /// Blocks until all submitted work is done.
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+        Ok(())
+    }
+
+    /// The pieces burn's wgpu backend takes to run on this same device and queue
+    /// (`Device::wgpu_options().setup(..)`), as the learner will.
+    pub fn burn_setup(&self) -> burn::backend::wgpu::WgpuSetup {
+        burn::backend::wgpu::WgpuSetup {
+            instance: self.instance.clone(),
+            adapter: self.adapter.clone(),
+            device: self.device.clone(),
+            queue: self.queue.clone(),
+            backend: self.info.backend,
+        }
+    }
+}
+
+/// The value of a named limit (the names of `wgpu::Limits`' fields).
+fn limit_value(l: &wgpu::Limits, name: &str) -> Option<u64> {
+    Some(match name {
+        "max_storage_buffers_per_shader_stage" => l.max_storage_buffers_per_shader_stage as u64,
+        "max_uniform_buffers_per_shader_stage" => l.max_uniform_buffers_per_shader_stage as u64,
+        "max_compute_invocations_per_workgroup" => l.max_compute_invocations_per_workgroup as u64,
+        "max_compute_workgroup_size_x" => l.max_compute_workgroup_size_x as u64,
+        "max_compute_workgroup_size_y" => l.max_compute_workgroup_size_y as u64,
+        "max_compute_workgroups_per_dimension" => l.max_compute_workgroups_per_dimension as u64,
+        "max_compute_workgroup_storage_size" => l.max_compute_workgroup_storage_size as u64,
+        "max_storage_buffer_binding_size" => l.max_storage_buffer_binding_size as u64,
+        "max_buffer_size" => l.max_buffer_size,
+        "max_bind_groups" => l.max_bind_groups as u64,
+        _ => return None,
+    })
+}
+
+/// Checks `needs` (limit name, least value) against `limits`; the error names the first limit
+/// that falls short.
+pub fn check_limits(limits: &wgpu::Limits, needs: &[(&str, u64)]) -> Result<()> {
+    for &(name, need) in needs {
+        let have = limit_value(limits, name)
+            .ok_or_else(|| anyhow!("internal: unknown wgpu limit `{name}`"))?;
+        if have < need {
+            bail!("the GPU adapter's limit `{name}` is {have}, but {need} is needed");
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_names_parse_and_unknown_ones_are_errors() {
+        assert_eq!("auto".parse::<DeviceChoice>().unwrap(), DeviceChoice::Auto);
+        assert_eq!(" GPU ".parse::<DeviceChoice>().unwrap(), DeviceChoice::Gpu);
+        assert_eq!("cpu".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cpu);
+        let e = "cuda".parse::<DeviceChoice>().unwrap_err().to_string();
+        assert!(e.contains("cuda") && e.contains("auto, cpu, gpu"), "{e}");
+    }
+
+    #[test]
+    fn a_missing_limit_is_named() {
+        let l = wgpu::Limits {
+            max_storage_buffers_per_shader_stage: 2,
+            ..wgpu::Limits::default()
+        };
+        check_limits(&l, &[("max_compute_invocations_per_workgroup", 256)]).unwrap();
+        let e = check_limits(&l, &[("max_storage_buffers_per_shader_stage", 3)])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("max_storage_buffers_per_shader_stage") && e.contains('2'),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn hardware_adapters_rank_above_software() {
+        assert!(rank(wgpu::DeviceType::DiscreteGpu) > rank(wgpu::DeviceType::IntegratedGpu));
+        assert!(rank(wgpu::DeviceType::Other) > rank(wgpu::DeviceType::Cpu));
+    }
+}

@@ -1,0 +1,231 @@
+//! The GPU path against its CPU twin: batch-rendered frames, device listing and choice.
+//!
+//! These tests need a wgpu adapter (Mesa's lavapipe is enough). Without one they report
+//! themselves skipped, except when `CI=true` or `LAGRASP_REQUIRE_GPU=1`: then a missing adapter
+//! fails them, so a broken driver install cannot pass silently.
+
+use std::sync::Arc;
+
+use lagrasp::gpu::GpuContext;
+use lagrasp::policy::BaselinePolicy;
+use lagrasp::render::{cpu::CpuRenderer, gpu::GpuRenderer, Primitive, FRAME_LEN};
+use lagrasp::scene::SceneSpec;
+use lagrasp::sim::VecEnv;
+
+fn gpu_required() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
+        || std::env::var("LAGRASP_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
+
+/// The process's GPU context (software adapters accepted: these are correctness tests).
+fn gpu(test: &str) -> Option<Arc<GpuContext>> {
+    match GpuContext::shared(true) {
+        Ok(c) => Some(c),
+        Err(e) if gpu_required() => panic!("{test}: a GPU adapter is required here: {e:#}"),
+        Err(e) => {
+            eprintln!("{test}: SKIPPED (no GPU adapter: {e:#})");
+            None
+        }
+    }
+}
+
+/// `n` environments after `steps` random-policy steps: a mix of episode phases.
+fn env_after(sc: &SceneSpec, n: usize, seed: u64, steps: usize) -> VecEnv {
+    let mut env = VecEnv::new(sc, n, seed, 2).unwrap();
+    let mut pol = BaselinePolicy::parse("random", n, seed).unwrap();
+    let (mut a, mut o) = (Vec::new(), Vec::new());
+    for _ in 0..steps {
+        pol.act(&env, &mut a);
+        env.step(&a, &mut o);
+    }
+    env
+}
+
+struct Diff {
+    /// Channel values that differ by more than 1/255.
+    over_1: usize,
+    max: u8,
+    total: usize,
+}
+
+fn diff(a: &[u8], b: &[u8]) -> Diff {
+    assert_eq!(a.len(), b.len());
+    let mut d = Diff {
+        over_1: 0,
+        max: 0,
+        total: a.len(),
+    };
+    for (x, y) in a.iter().zip(b) {
+        let e = x.abs_diff(*y);
+        d.max = d.max.max(e);
+        d.over_1 += (e > 1) as usize;
+    }
+    d
+}
+
+#[test]
+fn gpu_frames_equal_cpu_frames_mid_episode() {
+    let Some(ctx) = gpu("gpu_frames_equal_cpu_frames_mid_episode") else {
+        return;
+    };
+    let sc = SceneSpec::default_scene();
+    let cpu = CpuRenderer::new(&sc);
+    let mut gpu = GpuRenderer::new(ctx, &sc).unwrap();
+    let n = 96;
+    for (seed, steps) in [(11, 3), (12, 7), (13, 15)] {
+        let env = env_after(&sc, n, seed, steps);
+        let (mut want, mut got) = (Vec::new(), Vec::new());
+        env.render_cpu(&cpu, &mut want);
+        gpu.render_batch(env.primitives(), env.primitives_per_env(), &mut got)
+            .unwrap();
+        assert_eq!(got.len(), n * FRAME_LEN);
+        let d = diff(&want, &got);
+        let frac = d.over_1 as f64 / d.total as f64;
+        eprintln!(
+            "seed {seed}, {steps} steps: {} of {} values off by > 1/255 ({:.5}%), max {}",
+            d.over_1,
+            d.total,
+            100.0 * frac,
+            d.max
+        );
+        assert!(
+            frac <= 0.005,
+            "{:.4}% of values differ by > 1/255",
+            100.0 * frac
+        );
+        assert!(d.max <= 8, "a value differs by {}/255", d.max);
+        // The frames are not blank: the comparison means something.
+        let distinct: std::collections::HashSet<u8> = got.iter().copied().collect();
+        assert!(distinct.len() > 20, "GPU frames look blank");
+    }
+}
+
+#[test]
+fn gpu_buffers_are_reused_across_batch_sizes() {
+    let Some(ctx) = gpu("gpu_buffers_are_reused_across_batch_sizes") else {
+        return;
+    };
+    let sc = SceneSpec::default_scene();
+    let cpu = CpuRenderer::new(&sc);
+    let mut gpu = GpuRenderer::new(ctx, &sc).unwrap();
+    let env = env_after(&sc, 70, 21, 4);
+    let per = env.primitives_per_env();
+    let mut big = Vec::new();
+    gpu.render_batch(env.primitives(), per, &mut big).unwrap();
+    // A smaller batch after a bigger one, then a single frame: same frames as rendering alone.
+    for n in [5usize, 1] {
+        let mut small = Vec::new();
+        gpu.render_batch(&env.primitives()[..n * per], per, &mut small)
+            .unwrap();
+        assert_eq!(small.len(), n * FRAME_LEN);
+        assert!(small[..] == big[..n * FRAME_LEN], "first {n} frames differ");
+        let mut want = vec![0u8; FRAME_LEN];
+        cpu.render_frame(&env.primitives()[..per], &mut want);
+        assert!(diff(&want, &small[..FRAME_LEN]).max <= 8);
+    }
+    // Moving a primitive changes the frame: nothing is cached between calls.
+    let mut moved: Vec<Primitive> = env.primitives()[..per].to_vec();
+    let glass = per - 1;
+    moved[glass].center[2] += 0.05;
+    let mut after = Vec::new();
+    gpu.render_batch(&moved, per, &mut after).unwrap();
+    assert!(
+        after[..] != big[..FRAME_LEN],
+        "moving the glass changed nothing"
+    );
+}
+
+#[test]
+fn too_many_primitives_per_env_is_an_error() {
+    let Some(ctx) = gpu("too_many_primitives_per_env_is_an_error") else {
+        return;
+    };
+    let sc = SceneSpec::default_scene();
+    let mut gpu = GpuRenderer::new(ctx, &sc).unwrap();
+    let prims = vec![Primitive::default(); 33];
+    let e = gpu.render(&prims, 33).unwrap_err().to_string();
+    assert!(e.contains("primitives per environment"), "{e}");
+}
+
+#[test]
+fn devices_lists_the_adapter_and_auto_skips_software_ones() {
+    let Some(ctx) = gpu("devices_lists_the_adapter_and_auto_skips_software_ones") else {
+        return;
+    };
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args(["devices", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let (choice, adapters) = lines.split_last().unwrap();
+    assert!(
+        adapters.iter().any(|a| a["name"] == ctx.info.name.as_str()),
+        "{text}"
+    );
+    let any_hardware = adapters.iter().any(|a| a["device_type"] != "Cpu");
+    if any_hardware {
+        assert!(
+            choice["auto"].as_str().unwrap().starts_with("gpu"),
+            "{text}"
+        );
+    } else {
+        assert_eq!(choice["auto"], "cpu", "{text}");
+    }
+    if gpu_required() && !any_hardware {
+        // CI runs on lavapipe: it must be the adapter found.
+        assert!(
+            adapters
+                .iter()
+                .any(|a| a["name"].as_str().unwrap().contains("llvmpipe")),
+            "{text}"
+        );
+    }
+}
+
+#[test]
+fn gpu_without_software_permission_is_refused_on_llvmpipe() {
+    let Some(ctx) = gpu("gpu_without_software_permission_is_refused_on_llvmpipe") else {
+        return;
+    };
+    if !ctx.is_software() {
+        return; // a hardware adapter is accepted either way
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args(["render", "--device", "gpu", "--envs", "1", "--out"])
+        .arg(std::env::temp_dir().join("lagrasp-refused.png"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--allow-software-adapter"), "{err}");
+}
+
+#[test]
+fn an_unknown_device_is_a_clear_error() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args(["render", "--device", "tpu", "--out", "x.png"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("tpu") && err.contains("auto, cpu, gpu"),
+        "{err}"
+    );
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args(["render", "--out", "x.png"])
+        .env("LAGRASP_DEVICE", "quantum")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("quantum"));
+}
