@@ -173,6 +173,8 @@ pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
+    /// burn's device on this context, registered once (`burn_device`).
+    burn: OnceLock<Result<burn::tensor::Device, String>>,
 }
 
 impl fmt::Debug for GpuContext {
@@ -247,6 +249,7 @@ impl GpuContext {
             device,
             queue,
             info,
+            burn: OnceLock::new(),
         })
     }
 
@@ -268,8 +271,25 @@ impl GpuContext {
         Ok(())
     }
 
+    /// burn's wgpu device on this same wgpu device and queue (registered with burn once per
+    /// process; later calls return a clone). Flush burn's work (`Device::flush`) before
+    /// submitting our own on the shared queue.
+    pub fn burn_device(&self) -> Result<burn::tensor::Device> {
+        self.burn
+            .get_or_init(|| {
+                burn::tensor::Device::wgpu_options()
+                    .setup(self.burn_setup())
+                    .init()
+                    .map_err(|e| {
+                        format!("burn cannot use the GPU device `{}`: {e}", self.info.name)
+                    })
+            })
+            .clone()
+            .map_err(|e| anyhow!(e))
+    }
+
     /// The pieces burn's wgpu backend takes to run on this same device and queue
-    /// (`Device::wgpu_options().setup(..)`), as the learner will.
+    /// (`Device::wgpu_options().setup(..)`).
     pub fn burn_setup(&self) -> burn::backend::wgpu::WgpuSetup {
         burn::backend::wgpu::WgpuSetup {
             instance: self.instance.clone(),

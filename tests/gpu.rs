@@ -229,3 +229,18 @@ fn an_unknown_device_is_a_clear_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("quantum"));
 }
+
+#[test]
+fn burn_computes_on_the_shared_device() {
+    let Some(ctx) = gpu("burn_computes_on_the_shared_device") else {
+        return;
+    };
+    use burn::tensor::Tensor;
+    let d = ctx.burn_device().unwrap();
+    let t = Tensor::<2>::from_floats([[1.0, 2.0], [3.0, 4.0]], &d);
+    let s: f32 = t.clone().matmul(t).sum().into_scalar();
+    // [[7, 10], [15, 22]] sums to 54.
+    assert_eq!(s, 54.0);
+    // The same registration again: a clone, not a second device.
+    assert!(ctx.burn_device().is_ok());
+}
