@@ -4,7 +4,9 @@
 
 pub mod bench;
 pub mod eval;
+pub mod imagination;
 pub mod policy;
 pub mod render;
 pub mod scene;
 pub mod sim;
+pub mod world_model;

@@ -1,0 +1,321 @@
+//! LA-imagination (Algorithm 1, §IV-B) and its baselines: imagined rollouts in latent space from
+//! each environment's φ_t through the local models of the nodes they pass.
+//!
+//! For each environment: scale <e_prd> of its node n to [0, 1] (see
+//! `WorldModelConfig::imagination_scale`), draw c ~ U[0, 1); while c < 1 − scaled error and fewer
+//! than D_max steps: a_i ~ π(φ_i) (the actor's output plus Gaussian noise of σ =
+//! `actor_sigma`, clipped to [-1, 1]), φ̂_{i+1} = M_n(φ_i, a_i), r̂_i = R_n(φ_i, a_i), emit
+//! (φ_i, a_i, r̂_i, φ̂_{i+1}), move to φ̂_{i+1}, find its best-matching node without adding one,
+//! rescale, redraw c. "i ≤ D_max" of the printed algorithm is read as at most D_max steps.
+//!
+//! All environments' rollouts advance together: one actor call and one batched local-model
+//! evaluation per depth level over the rollouts still running. Every random draw comes from the
+//! environment's own RNG in a fixed order (c, then the action noise, then the next c), so the
+//! same seed gives the same rollouts whatever the thread count.
+//!
+//! The actor is a plain closure over a batch of latents returning the actor's outputs (the means
+//! of π): this module knows nothing of burn. The local models may be swapped for a GPU twin
+//! through [`Imagination::rollouts_with`]. Imagined transitions are never terminal: the paper's
+//! M_n and R_n predict no termination.
+
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+
+use crate::sim::env_seed;
+use crate::world_model::itm::NodeId;
+use crate::world_model::local_models::{Query, OUT};
+use crate::world_model::{Action, Latent, WorldModel, WorldModelConfig, LATENT_DIM};
+
+/// Which imagination runs (Table I's three columns).
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ImaginationKind {
+    /// Learning-adaptive: Algorithm 1.
+    #[default]
+    La,
+    /// Always D_max steps, whatever the error (Table I's baseline).
+    Static,
+    /// No imagination (plain Deep ICAC).
+    None,
+}
+
+/// One imagined transition T_i^latent = (φ_i, a_i, r̂_i, φ̂_{i+1}) for B_latent.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ImaginedTransition {
+    pub phi: Latent,
+    pub action: Action,
+    /// r̂_i = R_n(φ_i, a_i).
+    pub reward: f32,
+    /// φ̂_{i+1} = M_n(φ_i, a_i).
+    pub next_phi: Latent,
+    /// The environment whose rollout this is.
+    pub env: u32,
+    /// i: its depth in the rollout (0 = first).
+    pub depth: u32,
+    /// n: the node whose model imagined it.
+    pub node: NodeId,
+}
+
+/// Rollout settings and one RNG per environment.
+pub struct Imagination {
+    kind: ImaginationKind,
+    d_max: usize,
+    actor_sigma: f32,
+    rngs: Vec<Pcg64>,
+}
+
+/// Mixed into the master seed for the imagination RNG streams.
+const IMAGINATION_SEED_SALT: u64 = 0x696D_6167_696E_6531;
+
+impl Imagination {
+    /// Imagination of `kind` for `envs` environments, D_max and σ from `cfg`, seeded from `seed`.
+    pub fn new(kind: ImaginationKind, cfg: &WorldModelConfig, envs: usize, seed: u64) -> Self {
+        Self {
+            kind,
+            d_max: cfg.d_max,
+            actor_sigma: cfg.actor_sigma,
+            rngs: (0..envs)
+                .map(|e| Pcg64::seed_from_u64(env_seed(seed ^ IMAGINATION_SEED_SALT, e as u64)))
+                .collect(),
+        }
+    }
+
+    pub fn kind(&self) -> ImaginationKind {
+        self.kind
+    }
+
+    /// Rolls out from `starts[e]` = (n, φ_t) of every environment e (`starts.len()` must equal
+    /// the environment count), appending the imagined transitions to `out` (ordered by depth,
+    /// then environment). `actor` maps a batch of latents to the actor's outputs. Returns each
+    /// environment's rollout depth.
+    pub fn rollouts(
+        &mut self,
+        wm: &WorldModel,
+        starts: &[(NodeId, Latent)],
+        actor: impl FnMut(&[Latent]) -> Vec<Action>,
+        out: &mut Vec<ImaginedTransition>,
+    ) -> Vec<u32> {
+        let models = wm.models();
+        self.rollouts_with(
+            wm,
+            starts,
+            actor,
+            |q: &[Query], o: &mut Vec<[f32; OUT]>| models.evaluate_into(q, o),
+            out,
+        )
+    }
+
+    /// [`Imagination::rollouts`] with the local models evaluated by `eval` (e.g. a GPU twin of
+    /// `LocalModels::evaluate_into`): called once per depth level with the running rollouts'
+    /// queries, it fills one `[φ̂, r̂]` row per query.
+    pub fn rollouts_with(
+        &mut self,
+        wm: &WorldModel,
+        starts: &[(NodeId, Latent)],
+        mut actor: impl FnMut(&[Latent]) -> Vec<Action>,
+        mut eval: impl FnMut(&[Query], &mut Vec<[f32; OUT]>),
+        out: &mut Vec<ImaginedTransition>,
+    ) -> Vec<u32> {
+        assert_eq!(
+            starts.len(),
+            self.rngs.len(),
+            "one start per environment"
+        );
+        let n = starts.len();
+        let mut depth = vec![0u32; n];
+        if self.kind == ImaginationKind::None || self.d_max == 0 {
+            return depth;
+        }
+        let mut node: Vec<NodeId> = starts.iter().map(|s| s.0).collect();
+        let mut phi: Vec<Latent> = starts.iter().map(|s| s.1).collect();
+        let mut active: Vec<usize> = (0..n)
+            .filter(|&e| self.gate(e, wm, node[e]))
+            .collect();
+        let (mut batch, mut queries, mut outs) = (Vec::new(), Vec::new(), Vec::new());
+        for level in 0..self.d_max {
+            if active.is_empty() {
+                break;
+            }
+            batch.clear();
+            batch.extend(active.iter().map(|&e| phi[e]));
+            let means = actor(&batch);
+            assert_eq!(means.len(), batch.len(), "one action per latent");
+            queries.clear();
+            for (&e, mean) in active.iter().zip(&means) {
+                let a = self.sample_action(e, mean);
+                queries.push(Query::new(node[e], phi[e], a));
+            }
+            eval(&queries, &mut outs);
+            assert_eq!(outs.len(), queries.len(), "one output per query");
+            let nexts: Vec<Latent> = outs
+                .iter()
+                .map(|o| o[..LATENT_DIM].try_into().expect("latent part"))
+                .collect();
+            let matched = wm.itm().nearest_batch(&nexts);
+            let mut still = Vec::with_capacity(active.len());
+            for (k, &e) in active.iter().enumerate() {
+                out.push(ImaginedTransition {
+                    phi: phi[e],
+                    action: queries[k].action,
+                    reward: outs[k][LATENT_DIM],
+                    next_phi: nexts[k],
+                    env: e as u32,
+                    depth: level as u32,
+                    node: node[e],
+                });
+                depth[e] += 1;
+                phi[e] = nexts[k];
+                // A non-finite prediction matches no node: the rollout ends there.
+                let Some((m, _)) = matched[k] else { continue };
+                node[e] = m;
+                if level + 1 < self.d_max && self.gate(e, wm, m) {
+                    still.push(e);
+                }
+            }
+            active = still;
+        }
+        depth
+    }
+
+    /// Whether environment `e` takes an imagined step from node `n` (draws c for `la`).
+    fn gate(&mut self, e: usize, wm: &WorldModel, n: NodeId) -> bool {
+        match self.kind {
+            ImaginationKind::None => false,
+            ImaginationKind::Static => true,
+            ImaginationKind::La => {
+                let c: f32 = self.rngs[e].random();
+                c < 1.0 - wm.scaled_error(n)
+            }
+        }
+    }
+
+    /// a ~ π(φ): the actor's output plus N(0, σ²) noise per component, clipped to [-1, 1].
+    fn sample_action(&mut self, e: usize, mean: &Action) -> Action {
+        let rng = &mut self.rngs[e];
+        let sigma = self.actor_sigma;
+        std::array::from_fn(|k| {
+            let z: f32 = rng.sample(StandardNormal);
+            (mean[k] + sigma * z).clamp(-1.0, 1.0)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world_model::StepInputs;
+
+    /// A world model with one node whose model has seen `steps` transitions of a fixed map.
+    fn trained(steps: usize, cfg: WorldModelConfig) -> WorldModel {
+        let mut wm = WorldModel::new(cfg, 1).unwrap();
+        let mut rng = Pcg64::seed_from_u64(2);
+        for _ in 0..steps {
+            let phi: Latent = std::array::from_fn(|_| rng.random_range(0.0..0.5));
+            let a: Action = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let next: Latent = std::array::from_fn(|k| 0.5 * phi[k] + 0.1 * a[k % 2]);
+            wm.observe(&StepInputs {
+                phi: &[phi],
+                action: &[a],
+                r_ext: &[0.0],
+                next_phi: &[next],
+                terminal: &[false],
+            })
+            .unwrap();
+        }
+        wm
+    }
+
+    fn zero_actor(b: &[Latent]) -> Vec<Action> {
+        vec![[0.0, 0.0]; b.len()]
+    }
+
+    #[test]
+    fn none_and_static_depths() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        let wm = trained(5, cfg.clone());
+        let starts = vec![(0, [0.2; LATENT_DIM]); 3];
+        let mut out = Vec::new();
+        let mut none = Imagination::new(ImaginationKind::None, &cfg, 3, 1);
+        assert_eq!(none.rollouts(&wm, &starts, zero_actor, &mut out), vec![0; 3]);
+        assert!(out.is_empty());
+        let mut st = Imagination::new(ImaginationKind::Static, &cfg, 3, 1);
+        assert_eq!(st.rollouts(&wm, &starts, zero_actor, &mut out), vec![7; 3]);
+        assert_eq!(out.len(), 21);
+        // Chained: each step starts where the previous one ended.
+        for e in 0..3u32 {
+            let mine: Vec<_> = out.iter().filter(|t| t.env == e).collect();
+            for w in mine.windows(2) {
+                assert_eq!(w[0].next_phi, w[1].phi);
+                assert_eq!(w[0].depth + 1, w[1].depth);
+            }
+            assert!(mine.iter().all(|t| t.action.iter().all(|a| a.abs() <= 1.0)));
+        }
+        // The transitions are the model's predictions.
+        let t = &out[0];
+        let o = wm.models().evaluate(&[Query::new(t.node, t.phi, t.action)])[0];
+        assert_eq!(&o[..LATENT_DIM], &t.next_phi);
+        assert_eq!(o[LATENT_DIM], t.reward);
+    }
+
+    #[test]
+    fn la_respects_reliability() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        // Fewer than σ predictions: unreliable, no imagination.
+        let wm = trained(10, cfg.clone());
+        let starts = vec![(0, [0.2; LATENT_DIM]); 8];
+        let mut out = Vec::new();
+        let mut la = Imagination::new(ImaginationKind::La, &cfg, 8, 1);
+        assert_eq!(la.rollouts(&wm, &starts, zero_actor, &mut out), vec![0; 8]);
+        // Reliable when new: the same node is scaled by its window max (its error fell over the
+        // first steps, so the scaled error is below 1) and imagines.
+        let cfg2 = WorldModelConfig {
+            new_node_reliable: true,
+            ..cfg.clone()
+        };
+        let wm2 = trained(10, cfg2.clone());
+        let s = wm2.scaled_error(0);
+        assert!(s > 0.0 && s < 1.0, "{s}");
+        let d = Imagination::new(ImaginationKind::La, &cfg2, 8, 1)
+            .rollouts(&wm2, &starts, zero_actor, &mut out);
+        assert!(d.iter().sum::<u32>() > 0, "{d:?}");
+        assert!(d.iter().all(|&x| x <= 7));
+    }
+
+    #[test]
+    fn same_seed_same_rollouts() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            imagination_scale: crate::world_model::ImaginationScale::LifeMax,
+            ..Default::default()
+        };
+        let wm = trained(400, cfg.clone());
+        let starts: Vec<_> = (0..16)
+            .map(|e| (0, [0.05 * e as f32 % 0.5; LATENT_DIM]))
+            .collect();
+        let run = |seed| {
+            let mut out = Vec::new();
+            let d = Imagination::new(ImaginationKind::La, &cfg, 16, seed).rollouts(
+                &wm,
+                &starts,
+                |b: &[Latent]| b.iter().map(|p| [p[0] - 0.25, p[1] - 0.25]).collect(),
+                &mut out,
+            );
+            (d, out)
+        };
+        let (d1, o1) = run(7);
+        assert_eq!((d1.clone(), o1.clone()), run(7));
+        assert!(d1.iter().sum::<u32>() > 0, "{d1:?}");
+        assert_ne!(o1, run(8).1);
+    }
+}

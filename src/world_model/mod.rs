@@ -1,0 +1,554 @@
+//! The world model of Deep ICAC (§IV-A): the Instantaneous Topological Map over the latent space,
+//! one local dynamics/reward model per ITM node, and the learning-progress intrinsic reward
+//! (Eq. 6-8). LA-imagination (Algorithm 1), which rolls these models out, is `crate::imagination`.
+//!
+//! The training loop calls [`WorldModel::observe`] once per environment step for all N
+//! environments; see its doc comment for the order of the work inside one call.
+//!
+//! Threads: nothing here owns a thread pool. The batched parts (model evaluation, training of the
+//! touched nodes, nearest-node searches) use rayon's current pool, so the caller decides with
+//! `pool.install(|| ...)`. Results are bit-identical whatever the thread count: every rayon task
+//! computes independent outputs, and every random draw comes from a per-node or per-environment
+//! RNG used in a fixed order.
+
+pub mod bench;
+pub mod intrinsic;
+pub mod itm;
+pub mod local_models;
+
+use anyhow::{bail, ensure, Result};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+
+use crate::sim::env_seed;
+use intrinsic::intrinsic_reward;
+use itm::{Itm, NodeId};
+use local_models::{LocalModels, Query, Transition, OUT};
+
+/// dim(φ): the latent size (§V, Fig. 1: 16-D).
+pub const LATENT_DIM: usize = 16;
+/// dim(A): shoulder and hand (§V).
+pub const ACTION_DIM: usize = 2;
+/// A latent state φ.
+pub type Latent = [f32; LATENT_DIM];
+/// An action a in [-1, 1]^2.
+pub type Action = [f32; ACTION_DIM];
+
+/// How distances are compared with e_max (ITM node adaptation, step 3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DistanceForm {
+    /// ||φ − w_n||² > e_max (the paper, §IV-A step 3).
+    Squared,
+    /// ||φ − w_n|| > e_max (the original ITM of Jockusch & Ritter).
+    Plain,
+}
+
+/// The norm of each prediction error e_prd in Eq. (6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ErrorNorm {
+    /// e = ||M_n(φ, a) − φ'||² + (R_n(φ, a) − r)² (Eq. 6 as printed).
+    Squared,
+    /// e = ||M_n(φ, a) − φ'|| + |R_n(φ, a) − r| (the author's code, PAPER-NOTES).
+    Plain,
+}
+
+/// How r_int = LP + e_per (Eq. 8) is brought to [-1, 1] (§V says only "we scale").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum IntrinsicScale {
+    /// LP / max(<e_prd> over the window W) (in [0, 1]) + min(e_per / e_max², 1), clipped to
+    /// [-1, 1] (PAPER-NOTES' suggestion; e_max² means e_max itself under `squared` distances).
+    WindowMax,
+    /// tanh(LP + e_per): unscaled terms squashed into [0, 1).
+    Tanh,
+    /// LP + e_per unscaled (an ablation: not in [-1, 1]).
+    None,
+}
+
+/// What the reward model R_n learns (PAPER-NOTES: an open point).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardTarget {
+    /// r_ext only (the author's code). Imagined rewards are then extrinsic only.
+    Ext,
+    /// r_ext + r_int (Algorithm 2, lines 14-15). r_int in the target is computed from the node's
+    /// LP *before* this transition's error enters it (the error needs the target first).
+    Total,
+}
+
+/// How Algorithm 1 scales a node's <e_prd> to [0, 1] before the gate c < 1 − <e_prd>.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ImaginationScale {
+    /// <e_t> / max(<e> over the node's last W+1 averages) (Algorithm 1, line 2, literally).
+    /// Relative: a model whose error has stopped falling scores ~1 and stops imagining, however
+    /// small its error.
+    WindowMax,
+    /// <e_t> / max(<e> over the node's whole life): the error relative to the node's worst,
+    /// so a converged model keeps imagining.
+    LifeMax,
+}
+
+/// How a new ITM node's local model starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelInit {
+    /// Fresh Glorot-uniform weights, zero biases (Keras's Dense defaults; the paper is silent).
+    Fresh,
+    /// A copy of the weights of the node it is connected to (ITM step 3's n); Adam and the error
+    /// statistics start fresh.
+    CopyNeighbour,
+}
+
+/// The world model's settings. `Default` is the paper's values (§V) and PAPER-NOTES' suggested
+/// defaults for what the paper leaves open.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldModelConfig {
+    /// e_max: the ITM node creation threshold (§V: 6.0; §IV-A step 3).
+    pub e_max: f32,
+    /// Whether e_max bounds the squared distance (the paper) or the plain one (open point).
+    pub e_max_distance: DistanceForm,
+    /// σ: the number of recent prediction errors averaged into <e_prd> (Eq. 6; §V: 40).
+    pub sigma: usize,
+    /// W: the time window of LP_t = |<e_t> − <e_{t−W}>| (Eq. 7; §V: 20), also the window over
+    /// which Algorithm 1 takes the maximum of <e_prd>.
+    pub lp_window: usize,
+    /// Whether Eq. (6) squares the error norms (the paper) or not (the author's code).
+    pub error_norm: ErrorNorm,
+    /// How r_int (Eq. 8) is scaled to [-1, 1] (§V; the how is open).
+    pub intrinsic_scale: IntrinsicScale,
+    /// Whether R_n learns r_ext or r_ext + r_int (open point).
+    pub reward_target: RewardTarget,
+    /// Hidden units of each local model (§V: 20 tanh). Fixed by the parameter layout: must be 20.
+    pub hidden: usize,
+    /// Adam learning rate of M_n and R_n (§V: 1e-3).
+    pub learning_rate: f32,
+    /// Adam β1 (Kingma & Ba's default 0.9; the paper names only Adam).
+    pub adam_beta1: f32,
+    /// Adam β2 (Kingma & Ba's default 0.999).
+    pub adam_beta2: f32,
+    /// Adam ε in m̂ / (√v̂ + ε) (Keras's default 1e-7, as the author's code used Keras).
+    pub adam_epsilon: f32,
+    /// Optimisation steps on M_n and R_n per timestep, per touched node (§V: 10).
+    pub train_steps: usize,
+    /// Minibatch of each local-model step, drawn uniformly from the node's recent transitions
+    /// (not in the paper: 16).
+    pub minibatch: usize,
+    /// Recent transitions kept per node for its training (not in the paper: 128).
+    pub buffer_size: usize,
+    /// D_max: the maximum imagination depth (Algorithm 1; §V: 7).
+    pub d_max: usize,
+    /// σ of the actor's Gaussian around its output, used for imagined actions (§V: 0.35);
+    /// the sampled action is clipped to [-1, 1] (PAPER-NOTES).
+    pub actor_sigma: f32,
+    /// How Algorithm 1 scales <e_prd> to [0, 1] (line 2: by its maximum over the window W).
+    pub imagination_scale: ImaginationScale,
+    /// Whether a node with fewer than σ predictions counts as reliable for imagination (scaled
+    /// error 0 when it has none yet) or unreliable (scaled error 1: no imagination until it has σ
+    /// predictions). PAPER-NOTES suggests unreliable (`false`).
+    pub new_node_reliable: bool,
+    /// How a new node's local model starts (open point).
+    pub new_model_init: ModelInit,
+}
+
+impl Default for WorldModelConfig {
+    fn default() -> Self {
+        Self {
+            e_max: 6.0,
+            e_max_distance: DistanceForm::Squared,
+            sigma: 40,
+            lp_window: 20,
+            error_norm: ErrorNorm::Squared,
+            intrinsic_scale: IntrinsicScale::WindowMax,
+            reward_target: RewardTarget::Ext,
+            hidden: local_models::HIDDEN,
+            learning_rate: 1e-3,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_epsilon: 1e-7,
+            train_steps: 10,
+            minibatch: 16,
+            buffer_size: 128,
+            d_max: 7,
+            actor_sigma: 0.35,
+            imagination_scale: ImaginationScale::WindowMax,
+            new_node_reliable: false,
+            new_model_init: ModelInit::Fresh,
+        }
+    }
+}
+
+impl WorldModelConfig {
+    /// Checks every value against its allowed range; the error names the field and the range.
+    pub fn validate(&self) -> Result<()> {
+        range("e_max", self.e_max as f64, 1e-6, 1e6)?;
+        range("sigma", self.sigma as f64, 1.0, 100_000.0)?;
+        range("lp_window", self.lp_window as f64, 1.0, 100_000.0)?;
+        if self.hidden != local_models::HIDDEN {
+            bail!(
+                "field `hidden` = {} is not allowed: must be {} (§V; the parameter layout is fixed)",
+                self.hidden,
+                local_models::HIDDEN
+            );
+        }
+        range("learning_rate", self.learning_rate as f64, 1e-9, 1.0)?;
+        range_open_hi("adam_beta1", self.adam_beta1 as f64, 0.0, 1.0)?;
+        range_open_hi("adam_beta2", self.adam_beta2 as f64, 0.0, 1.0)?;
+        range("adam_epsilon", self.adam_epsilon as f64, 1e-12, 1.0)?;
+        range("train_steps", self.train_steps as f64, 0.0, 1000.0)?;
+        range("minibatch", self.minibatch as f64, 1.0, 4096.0)?;
+        range("buffer_size", self.buffer_size as f64, 1.0, 1_000_000.0)?;
+        range("d_max", self.d_max as f64, 0.0, 1000.0)?;
+        range("actor_sigma", self.actor_sigma as f64, 0.0, 10.0)?;
+        Ok(())
+    }
+
+    /// The node creation threshold as a bound on the *squared* distance: e_max under `squared`,
+    /// e_max² under `plain`. Also the scale of e_per (a squared distance, Eq. 8).
+    pub fn e_max_sq(&self) -> f32 {
+        match self.e_max_distance {
+            DistanceForm::Squared => self.e_max,
+            DistanceForm::Plain => self.e_max * self.e_max,
+        }
+    }
+}
+
+fn range(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    if !v.is_finite() || v < lo || v > hi {
+        bail!("field `{field}` = {v} is out of range: allowed [{lo}, {hi}]");
+    }
+    Ok(())
+}
+
+fn range_open_hi(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    if !v.is_finite() || v < lo || v >= hi {
+        bail!("field `{field}` = {v} is out of range: allowed [{lo}, {hi})");
+    }
+    Ok(())
+}
+
+/// One environment step of N environments, as [`WorldModel::observe`] takes it.
+pub struct StepInputs<'a> {
+    /// φ_t of each environment.
+    pub phi: &'a [Latent],
+    /// a_t taken in each environment.
+    pub action: &'a [Action],
+    /// r_ext of each transition.
+    pub r_ext: &'a [f32],
+    /// φ_{t+1} (for a terminal transition: the encoding of its final frame).
+    pub next_phi: &'a [Latent],
+    /// Whether the transition ended the episode (success or topple). The paper's M_n and R_n
+    /// have no termination output, so terminal transitions are learned like any other (R_n must
+    /// learn their ±10); the flag is checked for length only, and imagined transitions are never
+    /// terminal.
+    pub terminal: &'a [bool],
+}
+
+/// What [`WorldModel::observe`] reports, one entry per environment unless said otherwise.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StepReport {
+    /// n: the best-matching (or newly created) node of φ_t; the start node of imagination.
+    pub nodes: Vec<NodeId>,
+    /// r_int of Eq. (8), scaled per [`WorldModelConfig::intrinsic_scale`].
+    pub r_int: Vec<f32>,
+    /// e_prd of M_n and R_n on this transition, before training on it (Eq. 6).
+    pub e_prd: Vec<f32>,
+    /// <e_prd> of n after this transition (Eq. 6).
+    pub mean_e_prd: Vec<f32>,
+    /// LP_t of n after this transition (Eq. 7), unscaled.
+    pub lp: Vec<f32>,
+    /// e_per = ||φ_{t+1} − w_m||², m the nearest node to φ_{t+1} (Eq. 8), unscaled.
+    pub e_per: Vec<f32>,
+    /// Nodes created in this step.
+    pub created: usize,
+    /// Nodes removed in this step (their local models and buffers went with them).
+    pub removed: Vec<NodeId>,
+}
+
+/// The ITM and its local models, updated once per environment step for all environments.
+pub struct WorldModel {
+    cfg: WorldModelConfig,
+    itm: Itm,
+    models: LocalModels,
+    seed: u64,
+    /// Models initialised so far: the index of each new model's RNG stream.
+    inits: u64,
+}
+
+impl WorldModel {
+    /// An empty world model (no ITM nodes yet: the first two distinct stimuli seed the map).
+    pub fn new(cfg: WorldModelConfig, seed: u64) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            itm: Itm::new(cfg.e_max_sq()),
+            models: LocalModels::new(&cfg),
+            cfg,
+            seed,
+            inits: 0,
+        })
+    }
+
+    pub fn config(&self) -> &WorldModelConfig {
+        &self.cfg
+    }
+
+    pub fn itm(&self) -> &Itm {
+        &self.itm
+    }
+
+    pub fn models(&self) -> &LocalModels {
+        &self.models
+    }
+
+    /// The number of ITM nodes (log it: the latent drifts while the encoder trains).
+    pub fn nodes(&self) -> usize {
+        self.itm.len()
+    }
+
+    /// <e_prd> of `node` scaled to [0, 1] for Algorithm 1's gate.
+    pub fn scaled_error(&self, node: NodeId) -> f32 {
+        self.models.stats(node).scaled_error(
+            self.cfg.imagination_scale,
+            self.cfg.new_node_reliable,
+            self.cfg.sigma,
+        )
+    }
+
+    /// One environment step of all N environments (Algorithm 2, lines 9-10, 13 and 15):
+    ///
+    /// 1. the ITM adapts to each φ_t in environment order (φ_t, not φ_{t+1}: Algorithm 2 line 9
+    ///    updates the map with the state the action was taken in, and n is the node whose model
+    ///    learns the transition); a created node gets a fresh model, a removed node loses its
+    ///    model, buffer and statistics; an environment whose node a later environment's update
+    ///    removed is re-matched to its nearest node;
+    /// 2. each transition's e_prd under its node's model, before training on it (one batched
+    ///    evaluation);
+    /// 3. e_per from the nearest node to each φ_{t+1};
+    /// 4. in environment order: <e_prd> and LP of the node, r_int, and the transition into the
+    ///    node's buffer;
+    /// 5. `train_steps` Adam steps for every touched node (rayon over nodes).
+    pub fn observe(&mut self, s: &StepInputs) -> Result<StepReport> {
+        let n = s.phi.len();
+        ensure!(
+            s.action.len() == n
+                && s.r_ext.len() == n
+                && s.next_phi.len() == n
+                && s.terminal.len() == n,
+            "world model inputs differ in length: phi {}, action {}, r_ext {}, next_phi {}, terminal {}",
+            n,
+            s.action.len(),
+            s.r_ext.len(),
+            s.next_phi.len(),
+            s.terminal.len()
+        );
+        for i in 0..n {
+            ensure!(
+                s.phi[i].iter().chain(&s.next_phi[i]).all(|x| x.is_finite())
+                    && s.action[i].iter().all(|x| x.is_finite())
+                    && s.r_ext[i].is_finite(),
+                "world model input of environment {i} is not finite"
+            );
+        }
+        let mut rep = StepReport::default();
+
+        // 1. ITM adaptation, in environment order.
+        let mut nodes: Vec<NodeId> = Vec::with_capacity(n);
+        let mut stale = vec![false; n];
+        for i in 0..n {
+            let step = self.itm.update(&s.phi[i])?;
+            for &r in &step.removed {
+                self.models.free_slot(r);
+                for (j, &nj) in nodes.iter().enumerate() {
+                    if nj == r {
+                        stale[j] = true;
+                    }
+                }
+            }
+            rep.removed.extend_from_slice(&step.removed);
+            if step.created {
+                let parent = (step.node != step.winner).then_some(step.winner);
+                self.init_model(step.node, parent);
+                rep.created += 1;
+            }
+            nodes.push(step.node);
+        }
+        for (j, node) in nodes.iter_mut().enumerate() {
+            if stale[j] {
+                *node = self.nearest_or_err(&s.phi[j])?;
+            }
+        }
+
+        // 2. e_prd of each node's model before training on the transition.
+        let queries: Vec<Query> = (0..n)
+            .map(|i| Query::new(nodes[i], s.phi[i], s.action[i]))
+            .collect();
+        let mut outs = Vec::new();
+        self.models.evaluate_into(&queries, &mut outs);
+
+        // 3. e_per: the squared distance of φ_{t+1} to its nearest node.
+        let e_max_sq = self.cfg.e_max_sq();
+        for next in s.next_phi {
+            let (_, d2) = self
+                .itm
+                .nearest(next)
+                .ok_or_else(|| anyhow::anyhow!("the ITM has no node"))?;
+            rep.e_per.push(d2);
+        }
+
+        // 4. Statistics, r_int and buffers, in environment order.
+        let mut touched = Vec::with_capacity(n);
+        for i in 0..n {
+            let node = nodes[i];
+            let e_per = rep.e_per[i];
+            let target_r = match self.cfg.reward_target {
+                RewardTarget::Ext => s.r_ext[i],
+                RewardTarget::Total => {
+                    let st = self.models.stats(node);
+                    s.r_ext[i]
+                        + intrinsic_reward(
+                            st.lp(),
+                            st.window_max(),
+                            e_per,
+                            e_max_sq,
+                            self.cfg.intrinsic_scale,
+                        )
+                }
+            };
+            let e = prediction_error(&outs[i], &s.next_phi[i], target_r, self.cfg.error_norm);
+            let st = self.models.stats_mut(node);
+            st.push(e);
+            let (mean, lp, wmax) = (st.mean(), st.lp(), st.window_max());
+            rep.r_int.push(intrinsic_reward(
+                lp,
+                wmax,
+                e_per,
+                e_max_sq,
+                self.cfg.intrinsic_scale,
+            ));
+            rep.e_prd.push(e);
+            rep.mean_e_prd.push(mean);
+            rep.lp.push(lp);
+            self.models.push_transition(
+                node,
+                Transition {
+                    phi: s.phi[i],
+                    action: s.action[i],
+                    reward: target_r,
+                    next_phi: s.next_phi[i],
+                },
+            );
+            touched.push(node);
+        }
+
+        // 5. Train every touched node.
+        touched.sort_unstable();
+        touched.dedup();
+        self.models.train(&touched, self.cfg.train_steps);
+        rep.nodes = nodes;
+        Ok(rep)
+    }
+
+    fn nearest_or_err(&self, phi: &Latent) -> Result<NodeId> {
+        self.itm
+            .nearest(phi)
+            .map(|(n, _)| n)
+            .ok_or_else(|| anyhow::anyhow!("the ITM has no node"))
+    }
+
+    fn init_model(&mut self, slot: NodeId, parent: Option<NodeId>) {
+        let rng = Pcg64::seed_from_u64(env_seed(self.seed ^ MODEL_SEED_SALT, self.inits));
+        self.inits += 1;
+        match (self.cfg.new_model_init, parent) {
+            (ModelInit::CopyNeighbour, Some(p)) if self.models.is_alive(p) => {
+                self.models.init_copy(slot, p, rng)
+            }
+            _ => self.models.init_fresh(slot, rng),
+        }
+    }
+}
+
+/// Mixed into the master seed for the local models' RNG streams.
+const MODEL_SEED_SALT: u64 = 0x6C6F_6361_6C5F_6D64;
+
+/// e_prd of Eq. (6) for one transition: `out` = [φ̂_{t+1} (16), r̂_t], the targets φ_{t+1}, r.
+pub fn prediction_error(out: &[f32; OUT], next_phi: &Latent, r: f32, norm: ErrorNorm) -> f32 {
+    let mut s = 0.0f32;
+    for k in 0..LATENT_DIM {
+        let d = out[k] - next_phi[k];
+        s += d * d;
+    }
+    let dr = out[LATENT_DIM] - r;
+    match norm {
+        ErrorNorm::Squared => s + dr * dr,
+        ErrorNorm::Plain => s.sqrt() + dr.abs(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers() {
+        let c = WorldModelConfig::default();
+        assert_eq!(c.e_max, 6.0);
+        assert_eq!((c.sigma, c.lp_window, c.hidden, c.train_steps, c.d_max), (40, 20, 20, 10, 7));
+        assert_eq!((c.learning_rate, c.actor_sigma), (1e-3, 0.35));
+        assert_eq!(c.e_max_distance, DistanceForm::Squared);
+        assert!(!c.new_node_reliable);
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn validate_names_field_and_range() {
+        let c = WorldModelConfig {
+            sigma: 0,
+            ..Default::default()
+        };
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("`sigma`") && e.contains("[1, 100000]"), "{e}");
+        let c = WorldModelConfig {
+            adam_beta2: 1.0,
+            ..Default::default()
+        };
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("`adam_beta2`") && e.contains("[0, 1)"), "{e}");
+        let c = WorldModelConfig {
+            hidden: 32,
+            ..Default::default()
+        };
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("`hidden`") && e.contains("must be 20"), "{e}");
+    }
+
+    #[test]
+    fn toml_fills_defaults_and_rejects_unknown_fields() {
+        let c: WorldModelConfig =
+            toml::from_str("e_max = 3.0\nimagination_scale = \"life-max\"").unwrap();
+        assert_eq!(c.e_max, 3.0);
+        assert_eq!(c.imagination_scale, ImaginationScale::LifeMax);
+        assert_eq!(c.sigma, 40);
+        assert!(toml::from_str::<WorldModelConfig>("e_maxx = 3.0").is_err());
+        let plain = WorldModelConfig {
+            e_max_distance: DistanceForm::Plain,
+            ..Default::default()
+        };
+        assert_eq!(plain.e_max_sq(), 36.0);
+    }
+
+    #[test]
+    fn prediction_error_norms() {
+        let mut out = [0.0f32; OUT];
+        out[0] = 3.0;
+        out[LATENT_DIM] = 1.0;
+        let mut next = [0.0f32; LATENT_DIM];
+        next[1] = 4.0;
+        // ||(3, -4)||² = 25, (1 - 3)² = 4.
+        assert_eq!(prediction_error(&out, &next, 3.0, ErrorNorm::Squared), 29.0);
+        assert_eq!(prediction_error(&out, &next, 3.0, ErrorNorm::Plain), 7.0);
+    }
+}
