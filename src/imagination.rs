@@ -29,9 +29,7 @@ use crate::world_model::local_models::{Query, OUT};
 use crate::world_model::{Action, Latent, WorldModel, WorldModelConfig, LATENT_DIM};
 
 /// Which imagination runs (Table I's three columns).
-#[derive(
-    Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum ImaginationKind {
     /// Learning-adaptive: Algorithm 1.
@@ -121,11 +119,7 @@ impl Imagination {
         mut eval: impl FnMut(&[Query], &mut Vec<[f32; OUT]>),
         out: &mut Vec<ImaginedTransition>,
     ) -> Vec<u32> {
-        assert_eq!(
-            starts.len(),
-            self.rngs.len(),
-            "one start per environment"
-        );
+        assert_eq!(starts.len(), self.rngs.len(), "one start per environment");
         let n = starts.len();
         let mut depth = vec![0u32; n];
         if self.kind == ImaginationKind::None || self.d_max == 0 {
@@ -133,9 +127,7 @@ impl Imagination {
         }
         let mut node: Vec<NodeId> = starts.iter().map(|s| s.0).collect();
         let mut phi: Vec<Latent> = starts.iter().map(|s| s.1).collect();
-        let mut active: Vec<usize> = (0..n)
-            .filter(|&e| self.gate(e, wm, node[e]))
-            .collect();
+        let mut active: Vec<usize> = (0..n).filter(|&e| self.gate(e, wm, node[e])).collect();
         let (mut batch, mut queries, mut outs) = (Vec::new(), Vec::new(), Vec::new());
         for level in 0..self.d_max {
             if active.is_empty() {
@@ -244,7 +236,10 @@ mod tests {
         let starts = vec![(0, [0.2; LATENT_DIM]); 3];
         let mut out = Vec::new();
         let mut none = Imagination::new(ImaginationKind::None, &cfg, 3, 1);
-        assert_eq!(none.rollouts(&wm, &starts, zero_actor, &mut out), vec![0; 3]);
+        assert_eq!(
+            none.rollouts(&wm, &starts, zero_actor, &mut out),
+            vec![0; 3]
+        );
         assert!(out.is_empty());
         let mut st = Imagination::new(ImaginationKind::Static, &cfg, 3, 1);
         assert_eq!(st.rollouts(&wm, &starts, zero_actor, &mut out), vec![7; 3]);

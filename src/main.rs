@@ -93,6 +93,12 @@ enum Cmd {
         /// One JSON object per line.
         #[arg(long)]
         json: bool,
+        /// ITM nodes / local models (`local-models`, `itm`).
+        #[arg(long, default_value_t = 1000)]
+        nodes: usize,
+        /// Queries per batched evaluation (`local-models`).
+        #[arg(long, default_value_t = 4096)]
+        batch: usize,
     },
 }
 
@@ -102,6 +108,10 @@ enum BenchKind {
     Physics,
     /// Frames/s of the CPU renderer.
     RenderCpu,
+    /// Local-model evaluations/s (batched) and training steps/s.
+    LocalModels,
+    /// Nearest-node queries/s of the ITM (one thread; printed once).
+    Itm,
 }
 
 fn threads_or_all(t: usize) -> usize {
@@ -207,21 +217,37 @@ fn main() -> Result<()> {
             seconds,
             seed,
             json,
+            nodes,
+            batch,
         } => {
+            use lagrasp::world_model::bench as wmb;
             let scene = SceneSpec::load_or_default(scene.as_deref())?;
+            let threads = match what {
+                BenchKind::Itm => vec![1],
+                _ => threads,
+            };
             for t in threads {
                 let t = threads_or_all(t);
-                let v = match what {
-                    BenchKind::Physics => lagrasp::bench::physics(&scene, envs, t, seconds, seed),
-                    BenchKind::RenderCpu => {
-                        lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)
+                let vs = match what {
+                    BenchKind::Physics => {
+                        vec![lagrasp::bench::physics(&scene, envs, t, seconds, seed)]
                     }
-                }
-                .context("benchmark failed")?;
-                if json {
-                    println!("{v}");
-                } else {
-                    println!("{}", serde_json::to_string_pretty(&v)?);
+                    BenchKind::RenderCpu => {
+                        vec![lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)]
+                    }
+                    BenchKind::LocalModels => vec![
+                        wmb::local_models_eval(nodes, batch, t, seconds, seed),
+                        wmb::local_models_train(nodes, t, seconds, seed),
+                    ],
+                    BenchKind::Itm => vec![wmb::itm_nearest(nodes, seconds, seed)],
+                };
+                for v in vs {
+                    let v = v.context("benchmark failed")?;
+                    if json {
+                        println!("{v}");
+                    } else {
+                        println!("{}", serde_json::to_string_pretty(&v)?);
+                    }
                 }
             }
         }

@@ -47,7 +47,10 @@ pub fn local_models_eval(
     seconds: f64,
     seed: u64,
 ) -> anyhow::Result<serde_json::Value> {
-    anyhow::ensure!(nodes > 0 && batch > 0, "--nodes and --batch must be at least 1");
+    anyhow::ensure!(
+        nodes > 0 && batch > 0,
+        "--nodes and --batch must be at least 1"
+    );
     let (lm, queries) = models_and_queries(nodes, batch, seed);
     let pool = pool(threads)?;
     let mut out = Vec::new();
@@ -136,7 +139,8 @@ pub fn itm_nearest(nodes: usize, seconds: f64, seed: u64) -> anyhow::Result<serd
     let (mut n, mut sink, t0) = (0u64, 0u64, Instant::now());
     while t0.elapsed().as_secs_f64() < seconds || n == 0 {
         for q in &queries {
-            sink = sink.wrapping_add(itm.nearest(std::hint::black_box(q)).map_or(0, |x| x.0) as u64);
+            sink =
+                sink.wrapping_add(itm.nearest(std::hint::black_box(q)).map_or(0, |x| x.0) as u64);
         }
         n += queries.len() as u64;
     }

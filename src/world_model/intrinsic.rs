@@ -162,7 +162,11 @@ mod tests {
         ];
         for (e, (mean, lp, wmax)) in [6.0, 3.0, 0.0, 3.0, 9.0].into_iter().zip(expect) {
             s.push(e);
-            assert_eq!((s.mean(), s.lp(), s.window_max()), (mean, lp, wmax), "after {e}");
+            assert_eq!(
+                (s.mean(), s.lp(), s.window_max()),
+                (mean, lp, wmax),
+                "after {e}"
+            );
         }
         assert_eq!(s.count(), 5);
         assert_eq!(s.life_max(), 6.0);
@@ -177,7 +181,11 @@ mod tests {
         for e in [6.0, 3.0] {
             s.push(e);
         }
-        assert_eq!(s.scaled_error(w, false, 3), 1.0, "2 < σ predictions: unreliable");
+        assert_eq!(
+            s.scaled_error(w, false, 3),
+            1.0,
+            "2 < σ predictions: unreliable"
+        );
         assert_eq!(s.scaled_error(w, true, 3), 4.5 / 6.0);
         for e in [0.0, 3.0] {
             s.push(e);
@@ -190,7 +198,11 @@ mod tests {
         for _ in 0..3 {
             s.push(0.0);
         }
-        assert_eq!(s.scaled_error(w, false, 3), 0.0, "a perfect model is reliable");
+        assert_eq!(
+            s.scaled_error(w, false, 3),
+            0.0,
+            "a perfect model is reliable"
+        );
     }
 
     #[test]

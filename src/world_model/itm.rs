@@ -18,8 +18,12 @@
 //!
 //! Node ids are slots: stable while the node lives, reused (last freed, first reused) after it is
 //! removed. [`Itm::update`] reports removed ids so the caller drops what it keeps per node.
-//! Weights live in one contiguous `[slots, 16]` array; a free slot holds +∞, so the nearest-node
-//! loop runs over every slot without a branch on liveness.
+//!
+//! Weights live in one contiguous `[slots, 16]` array, mirrored for the nearest-node search in
+//! blocks of 8 slots stored dimension-major (`[slots/8][16][8]`), so the search computes 8
+//! distances per vector lane set with no horizontal sums. A free slot holds +∞ in both, so the
+//! search runs over every slot without a branch on liveness. Every squared distance is summed
+//! over the 16 dimensions in order, so [`dist2`] and the search agree to the bit.
 
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
@@ -49,6 +53,8 @@ pub struct Itm {
     e_max_sq: f32,
     /// w of every slot, `[slots, 16]`; +∞ in free slots.
     weights: Vec<f32>,
+    /// The same weights as `[slots/8][16][8]` (dimension-major blocks of 8 slots), +∞ padded.
+    blocks: Vec<f32>,
     alive: Vec<bool>,
     /// N(i) of every slot (empty in free slots).
     edges: Vec<Vec<NodeId>>,
@@ -63,6 +69,7 @@ impl Itm {
         Self {
             e_max_sq,
             weights: Vec::new(),
+            blocks: Vec::new(),
             alive: Vec::new(),
             edges: Vec::new(),
             free: Vec::new(),
@@ -130,15 +137,24 @@ impl Itm {
     /// The nearest node to φ and its squared distance, without adapting the map (imagination's
     /// and e_per's lookup). `None` if the map is empty or φ is not finite. Ties go to the lower id.
     pub fn nearest(&self, phi: &Latent) -> Option<(NodeId, f32)> {
-        let (mut best, mut best_d) = (NodeId::MAX, f32::INFINITY);
-        for (i, w) in self.weights.chunks_exact(LATENT_DIM).enumerate() {
-            let d = dist2(phi, w);
-            if d < best_d {
-                best_d = d;
-                best = i as NodeId;
+        let mut best = [f32::INFINITY; LANES];
+        let mut block = [0u32; LANES];
+        for (b, blk) in self.blocks.chunks_exact(BLOCK).enumerate() {
+            let d = block_dist2(phi, blk);
+            for l in 0..LANES {
+                let lt = d[l] < best[l];
+                best[l] = if lt { d[l] } else { best[l] };
+                block[l] = if lt { b as u32 } else { block[l] };
             }
         }
-        (best != NodeId::MAX).then_some((best, best_d))
+        let mut out: Option<(NodeId, f32)> = None;
+        for l in 0..LANES {
+            let c = (block[l] * LANES as u32 + l as u32, best[l]);
+            if best[l] < f32::INFINITY && out.is_none_or(|o| before(c, o)) {
+                out = Some(c);
+            }
+        }
+        out
     }
 
     /// [`Itm::nearest`] of many latents (rayon over chunks); `None` where it has no answer.
@@ -149,23 +165,51 @@ impl Itm {
             .collect()
     }
 
-    /// The nearest and second nearest slots (n, n') with their squared distances; ties go to the
-    /// lower id. Needs two live nodes and a finite φ.
+    /// The nearest and second nearest slots (n, n'); ties go to the lower id. `None` without two
+    /// live nodes or with a non-finite φ.
     fn nearest2(&self, phi: &Latent) -> Option<(NodeId, NodeId)> {
-        let (mut b1, mut d1) = (NodeId::MAX, f32::INFINITY);
-        let (mut b2, mut d2) = (NodeId::MAX, f32::INFINITY);
-        for (i, w) in self.weights.chunks_exact(LATENT_DIM).enumerate() {
-            let d = dist2(phi, w);
-            if d < d2 {
-                if d < d1 {
-                    (b2, d2) = (b1, d1);
-                    (b1, d1) = (i as NodeId, d);
+        // Per lane, the best two (distance, block) in (distance, id) order.
+        let (mut d1, mut d2) = ([f32::INFINITY; LANES], [f32::INFINITY; LANES]);
+        let (mut b1, mut b2) = ([0u32; LANES], [0u32; LANES]);
+        for (b, blk) in self.blocks.chunks_exact(BLOCK).enumerate() {
+            let d = block_dist2(phi, blk);
+            let b = b as u32;
+            for l in 0..LANES {
+                let (lt1, lt2) = (d[l] < d1[l], d[l] < d2[l]);
+                d2[l] = if lt1 {
+                    d1[l]
+                } else if lt2 {
+                    d[l]
                 } else {
-                    (b2, d2) = (i as NodeId, d);
+                    d2[l]
+                };
+                b2[l] = if lt1 {
+                    b1[l]
+                } else if lt2 {
+                    b
+                } else {
+                    b2[l]
+                };
+                d1[l] = if lt1 { d[l] } else { d1[l] };
+                b1[l] = if lt1 { b } else { b1[l] };
+            }
+        }
+        let (mut first, mut second): (Option<(NodeId, f32)>, Option<(NodeId, f32)>) = (None, None);
+        for l in 0..LANES {
+            for (d, b) in [(d1[l], b1[l]), (d2[l], b2[l])] {
+                if d == f32::INFINITY || d.is_nan() {
+                    continue;
+                }
+                let c = (b * LANES as u32 + l as u32, d);
+                if first.is_none_or(|f| before(c, f)) {
+                    second = first;
+                    first = Some(c);
+                } else if second.is_none_or(|s| before(c, s)) {
+                    second = Some(c);
                 }
             }
         }
-        (b2 != NodeId::MAX).then_some((b1, b2))
+        Some((first?.0, second?.0))
     }
 
     /// Adapts the map to the stimulus φ (the three steps; seeding while it has under two nodes)
@@ -187,7 +231,9 @@ impl Itm {
             return Ok(step(v, v, true));
         }
         if self.live == 1 {
-            let (n, d) = self.nearest(phi).expect("one live node and a finite stimulus");
+            let (n, d) = self
+                .nearest(phi)
+                .expect("one live node and a finite stimulus");
             if d > self.e_max_sq {
                 let v = self.add_node(phi);
                 self.connect(v, n);
@@ -240,26 +286,38 @@ impl Itm {
 
     fn add_node(&mut self, w: &Latent) -> NodeId {
         self.live += 1;
-        if let Some(id) = self.free.pop() {
-            let i = id as usize;
-            self.weights[i * LATENT_DIM..(i + 1) * LATENT_DIM].copy_from_slice(w);
-            self.alive[i] = true;
+        let id = if let Some(id) = self.free.pop() {
+            self.alive[id as usize] = true;
             id
         } else {
             self.weights.extend_from_slice(w);
             self.alive.push(true);
             self.edges.push(Vec::new());
+            if self.blocks.len() < self.alive.len().div_ceil(LANES) * BLOCK {
+                self.blocks.extend_from_slice(&[f32::INFINITY; BLOCK]);
+            }
             (self.alive.len() - 1) as NodeId
-        }
+        };
+        self.set_weight(id, w);
+        id
     }
 
     fn remove_node(&mut self, id: NodeId) {
         let i = id as usize;
         debug_assert!(self.alive[i] && self.edges[i].is_empty());
-        self.weights[i * LATENT_DIM..(i + 1) * LATENT_DIM].fill(f32::INFINITY);
+        self.set_weight(id, &[f32::INFINITY; LATENT_DIM]);
         self.alive[i] = false;
         self.free.push(id);
         self.live -= 1;
+    }
+
+    fn set_weight(&mut self, id: NodeId, w: &Latent) {
+        let i = id as usize;
+        self.weights[i * LATENT_DIM..(i + 1) * LATENT_DIM].copy_from_slice(w);
+        let (b, l) = (i / LANES, i % LANES);
+        for (k, &x) in w.iter().enumerate() {
+            self.blocks[b * BLOCK + k * LANES + l] = x;
+        }
     }
 
     fn connect(&mut self, a: NodeId, b: NodeId) {
@@ -275,16 +333,42 @@ impl Itm {
     }
 }
 
-/// ||a − w||², summed in a fixed pairwise order so the compiler keeps it in vector registers.
+/// Slots per search block.
+const LANES: usize = 8;
+/// Floats per search block: 16 dimensions × 8 slots.
+const BLOCK: usize = LATENT_DIM * LANES;
+
+/// ||a − w||², summed over the dimensions in order (as the search does).
 #[inline(always)]
 pub fn dist2(a: &Latent, w: &[f32]) -> f32 {
-    let w: &[f32; LATENT_DIM] = w.try_into().expect("a weight of LATENT_DIM");
-    let mut s = [0.0f32; LATENT_DIM];
-    for k in 0..LATENT_DIM {
-        let d = a[k] - w[k];
-        s[k] = d * d;
+    let mut s = 0.0f32;
+    for (x, y) in a.iter().zip(w) {
+        let d = x - y;
+        s += d * d;
     }
-    reduce16(&s)
+    s
+}
+
+/// The squared distances from φ to the 8 slots of one dimension-major block.
+#[inline(always)]
+fn block_dist2(phi: &Latent, blk: &[f32]) -> [f32; LANES] {
+    let mut acc = [0.0f32; LANES];
+    for (k, &x) in phi.iter().enumerate() {
+        let row: &[f32; LANES] = blk[k * LANES..(k + 1) * LANES]
+            .try_into()
+            .expect("a block row");
+        for l in 0..LANES {
+            let d = x - row[l];
+            acc[l] += d * d;
+        }
+    }
+    acc
+}
+
+/// (id, d) ordered by distance, then id.
+#[inline(always)]
+fn before(a: (NodeId, f32), b: (NodeId, f32)) -> bool {
+    a.1 < b.1 || (a.1 == b.1 && a.0 < b.0)
 }
 
 #[inline(always)]
@@ -421,10 +505,7 @@ mod tests {
 
     #[test]
     fn ids_stable_after_removal_and_slots_reused() {
-        let mut m = Itm::with_nodes(
-            6.0,
-            &[p(0.0, 0.0), p(2.0, 0.0), p(1.0, 0.1), p(0.0, 9.0)],
-        );
+        let mut m = Itm::with_nodes(6.0, &[p(0.0, 0.0), p(2.0, 0.0), p(1.0, 0.1), p(0.0, 9.0)]);
         m.connect(0, 1);
         m.connect(0, 3);
         let s = m.update(&p(0.3, 0.1)).unwrap();
@@ -449,21 +530,22 @@ mod tests {
         let m = Itm::with_nodes(6.0, &nodes);
         for _ in 0..200 {
             let q: Latent = std::array::from_fn(|_| rng.random_range(0.0..4.0));
-            let brute = (0..nodes.len())
+            let mut all: Vec<(f64, usize)> = (0..nodes.len())
                 .map(|i| {
                     let d: f64 = (0..LATENT_DIM)
                         .map(|k| (q[k] as f64 - nodes[i][k] as f64).powi(2))
                         .sum();
                     (d, i)
                 })
-                .min_by(|a, b| a.partial_cmp(b).unwrap())
-                .unwrap();
+                .collect();
+            all.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            let brute = all[0];
             let (id, d) = m.nearest(&q).unwrap();
             assert_eq!(id as usize, brute.1);
+            assert_eq!(d, dist2(&q, &nodes[brute.1]));
             assert!((d as f64 - brute.0).abs() < 1e-4 * brute.0.max(1.0));
             let (n, n2) = m.nearest2(&q).unwrap();
-            assert_eq!(n, id);
-            assert_ne!(n, n2);
+            assert_eq!((n as usize, n2 as usize), (all[0].1, all[1].1));
         }
         let mut bad = nodes[0];
         bad[3] = f32::NAN;
@@ -471,6 +553,19 @@ mod tests {
         assert!(Itm::new(6.0).nearest(&nodes[0]).is_none());
         let mut m = m;
         assert!(m.update(&bad).is_err());
+    }
+
+    #[test]
+    fn ties_go_to_the_lower_id_across_blocks() {
+        // Slots 3 and 11 (different lanes and blocks) coincide.
+        let mut nodes: Vec<Latent> = (0..12).map(|i| p(10.0 * i as f32, 50.0)).collect();
+        nodes[11] = nodes[3];
+        let mut m = Itm::with_nodes(6.0, &nodes);
+        assert_eq!(m.nearest(&nodes[3]), Some((3, 0.0)));
+        assert_eq!(m.nearest2(&nodes[3]), Some((3, 11)));
+        m.remove_node(3);
+        assert_eq!(m.nearest(&nodes[3]), Some((11, 0.0)));
+        assert_eq!(m.nearest2(&p(91.0, 50.0)), Some((9, 10)));
     }
 
     #[test]

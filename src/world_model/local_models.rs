@@ -603,7 +603,12 @@ mod tests {
         for (q, o) in queries.iter().zip(&out) {
             let r = reference_forward(lm.slot_params(q.node), &input(&q.phi, &q.action));
             for k in 0..OUT {
-                assert!((o[k] as f64 - r[k]).abs() < 1e-5, "{k}: {} vs {}", o[k], r[k]);
+                assert!(
+                    (o[k] as f64 - r[k]).abs() < 1e-5,
+                    "{k}: {} vs {}",
+                    o[k],
+                    r[k]
+                );
             }
         }
         assert!(lm.slot_params(0)[PARAMS..].iter().all(|&x| x == 0.0));
@@ -623,7 +628,10 @@ mod tests {
         let mut grad = [0.0f32; STRIDE];
         let loss = loss_and_grad(&p, &batch, &mut grad);
         let ref_loss = reference_loss(&p, &batch);
-        assert!((loss as f64 - ref_loss).abs() < 1e-4 * ref_loss, "{loss} vs {ref_loss}");
+        assert!(
+            (loss as f64 - ref_loss).abs() < 1e-4 * ref_loss,
+            "{loss} vs {ref_loss}"
+        );
         // Central differences of the f64 reference loss, at every parameter.
         let h = 1e-3f32;
         let mut worst = 0.0f64;
@@ -635,7 +643,11 @@ mod tests {
             let fd = (reference_loss(&hi, &batch) - reference_loss(&lo, &batch)) / step;
             let err = (grad[i] as f64 - fd).abs() / (fd.abs() + 1e-2);
             worst = worst.max(err);
-            assert!(err < 1e-3, "param {i}: analytic {} vs numeric {fd}", grad[i]);
+            assert!(
+                err < 1e-3,
+                "param {i}: analytic {} vs numeric {fd}",
+                grad[i]
+            );
         }
         assert!(grad[PARAMS..].iter().all(|&g| g == 0.0));
         eprintln!("worst relative gradient error {worst:.2e}");
@@ -656,7 +668,11 @@ mod tests {
         }
         let loss1 = reference_loss(lm.slot_params(1), &data);
         assert!(loss1 < 0.2 * loss0, "{loss0} -> {loss1}");
-        assert_eq!(lm.slot_params(0), before0.as_slice(), "untouched slot unchanged");
+        assert_eq!(
+            lm.slot_params(0),
+            before0.as_slice(),
+            "untouched slot unchanged"
+        );
         assert_eq!(lm.last_trained(), &[1]);
         assert!(lm.slot_params(1)[PARAMS..].iter().all(|&x| x == 0.0));
     }

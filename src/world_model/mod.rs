@@ -496,7 +496,10 @@ mod tests {
     fn defaults_are_the_papers() {
         let c = WorldModelConfig::default();
         assert_eq!(c.e_max, 6.0);
-        assert_eq!((c.sigma, c.lp_window, c.hidden, c.train_steps, c.d_max), (40, 20, 20, 10, 7));
+        assert_eq!(
+            (c.sigma, c.lp_window, c.hidden, c.train_steps, c.d_max),
+            (40, 20, 20, 10, 7)
+        );
         assert_eq!((c.learning_rate, c.actor_sigma), (1e-3, 0.35));
         assert_eq!(c.e_max_distance, DistanceForm::Squared);
         assert!(!c.new_node_reliable);
@@ -538,6 +541,86 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(plain.e_max_sq(), 36.0);
+    }
+
+    fn p(x: f32, y: f32) -> Latent {
+        let mut v = [0.0; LATENT_DIM];
+        v[0] = x;
+        v[1] = y;
+        v
+    }
+
+    fn step(wm: &mut WorldModel, phis: &[Latent]) -> StepReport {
+        let n = phis.len();
+        wm.observe(&StepInputs {
+            phi: phis,
+            action: &vec![[0.5, -0.5]; n],
+            r_ext: &vec![1.0; n],
+            next_phi: phis,
+            terminal: &vec![false; n],
+        })
+        .unwrap()
+    }
+
+    /// Node 1 is a leaf of node 0; node 3 lies inside the Thales sphere through 0 and 1. In one
+    /// step, environment 0 matches node 1 and environment 1's update then removes it: environment
+    /// 0 is re-matched, and node 1's model, buffer and statistics go.
+    #[test]
+    fn a_node_removed_within_a_step_is_rematched_and_its_model_dropped() {
+        let cfg = WorldModelConfig {
+            e_max: 2.0,
+            ..Default::default()
+        };
+        let mut wm = WorldModel::new(cfg, 1).unwrap();
+        for (i, q) in [p(0.0, 0.0), p(4.0, 0.0), p(0.0, 3.0), p(1.5, 1.8)]
+            .iter()
+            .enumerate()
+        {
+            let r = step(&mut wm, &[*q]);
+            assert_eq!((r.nodes[0], r.created), (i as NodeId, 1));
+        }
+        assert_eq!(wm.itm().neighbours(1), &[0]);
+        assert_eq!(wm.models().stats(1).count(), 1);
+        let r = step(&mut wm, &[p(3.0, -1.5), p(0.6, 0.6)]);
+        assert_eq!(r.removed, vec![1]);
+        assert_eq!(r.nodes, vec![0, 0]);
+        assert!(!wm.itm().is_alive(1) && !wm.models().is_alive(1));
+        assert!(wm.models().buffer(1).is_empty());
+        assert_eq!(wm.models().stats(1).count(), 0);
+        assert_eq!(wm.models().stats(0).count(), 3);
+        assert_eq!(wm.models().buffer(0).len(), 3);
+        // The next node takes slot 1 with a fresh model.
+        let r = step(&mut wm, &[p(7.0, 0.0)]);
+        assert_eq!((r.nodes[0], r.created), (1, 1));
+        assert!(wm.models().is_alive(1));
+        assert_eq!(wm.models().buffer(1).len(), 1);
+    }
+
+    #[test]
+    fn reward_target_total_includes_r_int() {
+        for target in [RewardTarget::Ext, RewardTarget::Total] {
+            let cfg = WorldModelConfig {
+                reward_target: target,
+                ..Default::default()
+            };
+            let mut wm = WorldModel::new(cfg, 1).unwrap();
+            step(&mut wm, &[p(0.0, 0.0)]);
+            // φ_{t+1} off the node: e_per = 1.5² = 2.25, scaled by e_max = 6.
+            wm.observe(&StepInputs {
+                phi: &[p(0.0, 0.0)],
+                action: &[[0.0, 0.0]],
+                r_ext: &[1.0],
+                next_phi: &[p(1.5, 0.0)],
+                terminal: &[false],
+            })
+            .unwrap();
+            let stored = wm.models().buffer(0)[1].reward;
+            match target {
+                RewardTarget::Ext => assert_eq!(stored, 1.0),
+                // LP before this step is 0 (one average so far): r_int = 2.25 / 6.
+                RewardTarget::Total => assert!((stored - (1.0 + 2.25 / 6.0)).abs() < 1e-6),
+            }
+        }
     }
 
     #[test]
