@@ -194,7 +194,8 @@ impl Itm {
                 b1[l] = if lt1 { b } else { b1[l] };
             }
         }
-        let (mut first, mut second): (Option<(NodeId, f32)>, Option<(NodeId, f32)>) = (None, None);
+        let mut first: Option<(NodeId, f32)> = None;
+        let mut second = first;
         for l in 0..LANES {
             for (d, b) in [(d1[l], b1[l]), (d2[l], b2[l])] {
                 if d == f32::INFINITY || d.is_nan() {

@@ -391,13 +391,7 @@ pub fn tanh_fast(x: f32) -> f32 {
     const Q4: f32 = 1.185_347_056_866_54e-4_f64 as f32;
     const Q2: f32 = 2.268_434_632_439e-3_f64 as f32;
     const Q0: f32 = 4.893_525_185_543_85e-3_f64 as f32;
-    let x = if x > C {
-        C
-    } else if x < -C {
-        -C
-    } else {
-        x
-    };
+    let x = x.clamp(-C, C);
     let x2 = x * x;
     let p = ((((((P13 * x2 + P11) * x2 + P9) * x2 + P7) * x2 + P5) * x2 + P3) * x2 + P1) * x;
     let q = ((Q6 * x2 + Q4) * x2 + Q2) * x2 + Q0;
