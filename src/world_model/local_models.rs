@@ -120,8 +120,10 @@ pub struct LocalModels {
     minibatch: usize,
     sigma: usize,
     w: usize,
-    /// The slots trained by the last [`LocalModels::train`] (for a GPU twin's upload).
-    last_trained: Vec<NodeId>,
+    /// Slots whose parameters changed (initialised, freed or trained) since the last
+    /// [`LocalModels::take_dirty`], ascending once taken; `is_dirty` marks membership.
+    dirty: Vec<NodeId>,
+    is_dirty: Vec<bool>,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -150,7 +152,8 @@ impl LocalModels {
             minibatch: cfg.minibatch.max(1),
             sigma: cfg.sigma,
             w: cfg.lp_window,
-            last_trained: Vec::new(),
+            dirty: Vec::new(),
+            is_dirty: Vec::new(),
         }
     }
 
@@ -174,10 +177,22 @@ impl LocalModels {
         &self.params[i..i + STRIDE]
     }
 
-    /// The slots trained by the last [`LocalModels::train`], ascending: the rows of
-    /// [`LocalModels::params`] that changed since (besides slots initialised or freed).
-    pub fn last_trained(&self) -> &[NodeId] {
-        &self.last_trained
+    /// The slots whose rows of [`LocalModels::params`] changed (initialised, freed or trained)
+    /// since the last call, ascending: what a GPU twin re-uploads before evaluating.
+    pub fn take_dirty(&mut self) -> Vec<NodeId> {
+        for &s in &self.dirty {
+            self.is_dirty[s as usize] = false;
+        }
+        let mut d = std::mem::take(&mut self.dirty);
+        d.sort_unstable();
+        d
+    }
+
+    fn mark_dirty(&mut self, slot: NodeId) {
+        if !self.is_dirty[slot as usize] {
+            self.is_dirty[slot as usize] = true;
+            self.dirty.push(slot);
+        }
     }
 
     /// The error statistics (<e_prd>, LP) of a slot.
@@ -200,6 +215,7 @@ impl LocalModels {
             self.params.resize(need * STRIDE, 0.0);
             self.adam_m.resize(need * STRIDE, 0.0);
             self.adam_v.resize(need * STRIDE, 0.0);
+            self.is_dirty.resize(need, false);
             let (sigma, w) = (self.sigma, self.w);
             self.nodes.resize_with(need, || NodeState {
                 alive: false,
@@ -245,6 +261,7 @@ impl LocalModels {
 
     fn reset_slot(&mut self, slot: NodeId) {
         self.ensure_slot(slot);
+        self.mark_dirty(slot);
         let i = slot as usize * STRIDE;
         self.params[i..i + STRIDE].fill(0.0);
         self.adam_m[i..i + STRIDE].fill(0.0);
@@ -328,11 +345,13 @@ impl LocalModels {
                 want[s as usize] = true;
             }
         }
-        self.last_trained = (0..want.len() as NodeId)
-            .filter(|&s| want[s as usize])
-            .collect();
-        if steps == 0 || self.last_trained.is_empty() {
+        if steps == 0 {
             return;
+        }
+        for s in 0..want.len() as NodeId {
+            if want[s as usize] {
+                self.mark_dirty(s);
+            }
         }
         let (adam, mb) = (self.adam, self.minibatch);
         // Disjoint rows of the touched slots, then one rayon task per slot.
@@ -657,6 +676,8 @@ mod tests {
         }
         let loss0 = reference_loss(lm.slot_params(1), &data);
         let before0 = lm.slot_params(0).to_vec();
+        assert_eq!(lm.take_dirty(), vec![0, 1], "initialised");
+        assert!(lm.take_dirty().is_empty());
         for _ in 0..200 {
             lm.train(&[1], 10);
         }
@@ -667,7 +688,7 @@ mod tests {
             before0.as_slice(),
             "untouched slot unchanged"
         );
-        assert_eq!(lm.last_trained(), &[1]);
+        assert_eq!(lm.take_dirty(), vec![1], "trained");
         assert!(lm.slot_params(1)[PARAMS..].iter().all(|&x| x == 0.0));
     }
 

@@ -304,6 +304,12 @@ impl WorldModel {
         &self.models
     }
 
+    /// Slots whose local-model parameters changed since the last call (see
+    /// [`LocalModels::take_dirty`]): what a GPU twin re-uploads.
+    pub fn take_dirty(&mut self) -> Vec<NodeId> {
+        self.models.take_dirty()
+    }
+
     /// The number of ITM nodes (log it: the latent drifts while the encoder trains).
     pub fn nodes(&self) -> usize {
         self.itm.len()
