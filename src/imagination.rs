@@ -261,6 +261,34 @@ mod tests {
     }
 
     #[test]
+    fn one_batched_evaluation_per_depth_level() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        let wm = trained(5, cfg.clone());
+        let starts = vec![(0, [0.2; LATENT_DIM]); 5];
+        let (mut calls, mut actor_calls) = (Vec::new(), 0);
+        let mut out = Vec::new();
+        let d = Imagination::new(ImaginationKind::Static, &cfg, 5, 1).rollouts_with(
+            &wm,
+            &starts,
+            |b: &[Latent]| {
+                actor_calls += 1;
+                vec![[0.0, 0.0]; b.len()]
+            },
+            |q: &[Query], o: &mut Vec<[f32; OUT]>| {
+                calls.push(q.len());
+                wm.models().evaluate_into(q, o)
+            },
+            &mut out,
+        );
+        assert_eq!(d, vec![7; 5]);
+        assert_eq!(calls, vec![5; 7], "one call of all 5 rollouts per level");
+        assert_eq!(actor_calls, 7);
+    }
+
+    #[test]
     fn la_respects_reliability() {
         let cfg = WorldModelConfig {
             e_max: 1e5,
