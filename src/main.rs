@@ -119,6 +119,15 @@ enum Cmd {
         /// One JSON object per line.
         #[arg(long)]
         json: bool,
+        /// ITM nodes / local models (`local-models`, `itm`).
+        #[arg(long, default_value_t = 1000)]
+        nodes: usize,
+        /// Queries per batched evaluation (`local-models`).
+        #[arg(long, default_value_t = 4096)]
+        batch: usize,
+        /// `local-models`: the CPU path or the GPU twin.
+        #[command(flatten)]
+        device: DeviceArgs,
     },
 }
 
@@ -129,8 +138,12 @@ enum BenchKind {
     /// Frames/s of the CPU renderer.
     RenderCpu,
     /// Frames/s of the GPU batch renderer (upload + one dispatch; with and without readback).
-    /// Runs on whatever adapter there is, software ones included (it says which).
+    /// Runs on whatever adapter there is, software ones included (it says which); printed once.
     RenderGpu,
+    /// Local-model evaluations/s (batched) and training steps/s.
+    LocalModels,
+    /// Nearest-node queries/s of the ITM (one thread; printed once).
+    Itm,
 }
 
 fn threads_or_all(t: usize) -> usize {
@@ -278,41 +291,66 @@ fn main() -> Result<()> {
             seconds,
             seed,
             json,
+            nodes,
+            batch,
+            device,
         } => {
+            use lagrasp::world_model::bench as wmb;
             let scene = SceneSpec::load_or_default(scene.as_deref())?;
-            if let BenchKind::RenderGpu = what {
-                let ctx = lagrasp::gpu::GpuContext::shared(true)?;
-                if ctx.is_software() {
-                    eprintln!(
-                        "bench render-gpu: `{}` is a software adapter: correctness, not speed",
-                        ctx.info.name
-                    );
-                }
-                for v in lagrasp::bench::render_gpu(&scene, ctx, envs, seconds, seed)
-                    .context("benchmark failed")?
-                {
+            // Only `local-models` honours --device (the render benches name their path).
+            let dev = match what {
+                BenchKind::LocalModels => device.resolve()?,
+                _ => ComputeDevice::Cpu,
+            };
+            let threads = match what {
+                BenchKind::Itm | BenchKind::RenderGpu => vec![1],
+                BenchKind::LocalModels if dev.is_gpu() => vec![1],
+                _ => threads,
+            };
+            for t in threads {
+                let t = threads_or_all(t);
+                let vs = match what {
+                    BenchKind::Physics => {
+                        vec![lagrasp::bench::physics(&scene, envs, t, seconds, seed)]
+                    }
+                    BenchKind::RenderCpu => {
+                        vec![lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)]
+                    }
+                    BenchKind::LocalModels => match &dev {
+                        ComputeDevice::Gpu(ctx) => vec![wmb::local_models_eval_gpu(
+                            ctx.clone(),
+                            nodes,
+                            batch,
+                            seconds,
+                            seed,
+                        )],
+                        ComputeDevice::Cpu => vec![
+                            wmb::local_models_eval(nodes, batch, t, seconds, seed),
+                            wmb::local_models_train(nodes, t, seconds, seed),
+                        ],
+                    },
+                    BenchKind::Itm => vec![wmb::itm_nearest(nodes, seconds, seed)],
+                    BenchKind::RenderGpu => {
+                        let ctx = lagrasp::gpu::GpuContext::shared(true)?;
+                        if ctx.is_software() {
+                            eprintln!(
+                                "bench render-gpu: `{}` is a software adapter: correctness, not speed",
+                                ctx.info.name
+                            );
+                        }
+                        lagrasp::bench::render_gpu(&scene, ctx, envs, seconds, seed)?
+                            .into_iter()
+                            .map(Ok)
+                            .collect()
+                    }
+                };
+                for v in vs {
+                    let v = v.context("benchmark failed")?;
                     if json {
                         println!("{v}");
                     } else {
                         println!("{}", serde_json::to_string_pretty(&v)?);
                     }
-                }
-                return Ok(());
-            }
-            for t in threads {
-                let t = threads_or_all(t);
-                let v = match what {
-                    BenchKind::Physics => lagrasp::bench::physics(&scene, envs, t, seconds, seed),
-                    BenchKind::RenderCpu => {
-                        lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)
-                    }
-                    BenchKind::RenderGpu => unreachable!("handled above"),
-                }
-                .context("benchmark failed")?;
-                if json {
-                    println!("{v}");
-                } else {
-                    println!("{}", serde_json::to_string_pretty(&v)?);
                 }
             }
         }

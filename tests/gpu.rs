@@ -244,3 +244,54 @@ fn burn_computes_on_the_shared_device() {
     // The same registration again: a clone, not a second device.
     assert!(ctx.burn_device().is_ok());
 }
+
+#[test]
+fn gpu_local_models_equal_the_cpu_path() {
+    let Some(ctx) = gpu("gpu_local_models_equal_the_cpu_path") else {
+        return;
+    };
+    use lagrasp::world_model::bench::models_and_queries;
+    use lagrasp::world_model::gpu::GpuLocalModels;
+    use lagrasp::world_model::local_models::Transition;
+    let (mut lm, queries) = models_and_queries(300, 5000, 17);
+    let mut g = GpuLocalModels::new(ctx).unwrap();
+    let check = |lm: &lagrasp::world_model::local_models::LocalModels, g: &mut GpuLocalModels| {
+        let want = lm.evaluate(&queries);
+        let mut got = Vec::new();
+        g.evaluate_into(&queries, &mut got).unwrap();
+        assert_eq!(got.len(), want.len());
+        let mut worst = 0.0f32;
+        for (a, b) in want.iter().zip(&got) {
+            for (x, y) in a.iter().zip(b) {
+                worst = worst.max((x - y).abs());
+            }
+        }
+        eprintln!("max |GPU - CPU| = {worst:e}");
+        assert!(worst <= 1e-5, "max |GPU - CPU| = {worst}");
+        // Outputs are not trivially zero.
+        assert!(want.iter().flatten().any(|v| v.abs() > 0.1));
+    };
+    let dirty = lm.take_dirty();
+    g.sync(&lm, &dirty).unwrap();
+    check(&lm, &mut g);
+    // Train a few models: only their rows are re-uploaded, and the GPU follows.
+    for s in [3u32, 150, 299] {
+        for k in 0..32 {
+            let x = k as f32 * 0.05;
+            lm.push_transition(
+                s,
+                Transition {
+                    phi: [x; 16],
+                    action: [0.5, -0.5],
+                    reward: 1.0,
+                    next_phi: [x + 0.1; 16],
+                },
+            );
+        }
+    }
+    lm.train(&[3, 150, 299], 10);
+    let dirty = lm.take_dirty();
+    assert_eq!(dirty, vec![3, 150, 299]);
+    g.sync(&lm, &dirty).unwrap();
+    check(&lm, &mut g);
+}
