@@ -4,6 +4,7 @@
 
 pub mod agent;
 pub mod bench;
+pub mod config;
 pub mod eval;
 pub mod gpu;
 pub mod imagination;
@@ -11,4 +12,5 @@ pub mod policy;
 pub mod render;
 pub mod scene;
 pub mod sim;
+pub mod train;
 pub mod world_model;

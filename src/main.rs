@@ -101,6 +101,34 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Train Deep ICAC (+ imagination) from pixels: Algorithm 2 over N environments.
+    Train {
+        /// TOML config (every field optional; paper defaults); the resolved one goes to DIR.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Imagination: `la`, `static` or `none` (overrides the config).
+        #[arg(long)]
+        variant: Option<lagrasp::imagination::ImaginationKind>,
+        /// Episodes (overrides the config).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Environments in lockstep (overrides the config).
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Master seed (overrides the config).
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[command(flatten)]
+        device: DeviceArgs,
+        /// Run directory: config.toml, metrics.csv, losses.csv.
+        #[arg(long, default_value = "runs/latest")]
+        out: PathBuf,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Throughput benchmarks.
     Bench {
         what: BenchKind,
@@ -193,6 +221,61 @@ fn main() -> Result<()> {
                     println!("no GPU adapter found");
                 }
                 println!("--device auto picks: {pick}");
+            }
+        }
+        Cmd::Train {
+            config,
+            variant,
+            episodes,
+            envs,
+            seed,
+            scene,
+            device,
+            out,
+            json,
+        } => {
+            let mut cfg = match &config {
+                Some(p) => lagrasp::config::TrainConfig::load(p)?,
+                None => lagrasp::config::TrainConfig::default(),
+            };
+            if let Some(v) = variant {
+                cfg.variant = v;
+            }
+            if let Some(e) = episodes {
+                cfg.episodes = e;
+            }
+            if let Some(n) = envs {
+                cfg.envs = n;
+            }
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            cfg.validate().context("invalid command-line overrides")?;
+            let scene = SceneSpec::load_or_default(scene.as_deref())?;
+            let dev = device.resolve()?;
+            eprintln!(
+                "train: variant {:?}, {} episodes, {} envs, seed {}, device {}, out {}",
+                cfg.variant,
+                cfg.episodes,
+                cfg.envs,
+                cfg.seed,
+                dev.describe(),
+                out.display()
+            );
+            let s = lagrasp::train::run(cfg, &scene, &dev, &out, !json)?;
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!(
+                    "{} episodes, {} env steps in {:.1} s ({:.2} steps/s): mean return {:.3}, success {:.1}%, {} ITM nodes",
+                    s.episodes,
+                    s.env_steps,
+                    s.wall_s,
+                    s.env_steps_per_s,
+                    s.mean_ext_return,
+                    100.0 * s.success_rate,
+                    s.itm_nodes
+                );
             }
         }
         Cmd::Render {

@@ -1,0 +1,169 @@
+//! Every hyperparameter of a training run, with the paper's defaults and their sources.
+//!
+//! A run's config is one TOML file (`lagrasp train --config F`); every section and field may be
+//! left out (the default applies) but an unknown field is an error that names it. The resolved
+//! config is written to `DIR/config.toml` at the start of a run.
+
+use std::path::Path;
+
+use anyhow::{ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::agent::cacla::CaclaConfig;
+use crate::agent::replay::PerConfig;
+use crate::imagination::ImaginationKind;
+use crate::world_model::WorldModelConfig;
+
+/// The whole training configuration.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Master seed: environments, networks, exploration, replay, world model, imagination.
+    pub seed: u64,
+    /// Environments stepped in lockstep (the paper has one robot; N > 1 is ours).
+    pub envs: usize,
+    /// Episodes to run, over all environments (§V Results: 10K).
+    pub episodes: usize,
+    /// Which imagination: `la` (Algorithm 1), `static` (always D_max), `none` (Table I).
+    pub variant: ImaginationKind,
+    /// σ of the Gaussian exploration around the actor's output, clipped to [-1, 1] (§V: 0.35).
+    pub exploration_sigma: f32,
+    /// Minibatch size of every network update (§V: 64).
+    pub batch: usize,
+    /// Capacity of B_pixel (§V: 60K).
+    pub pixel_buffer: usize,
+    /// Capacity of B_latent (§V: 200K).
+    pub latent_buffer: usize,
+    /// Encoder/decoder/critic updates (Eq. 5) per real transition (Algorithm 2: one per step).
+    /// With N environments a lockstep makes N transitions, so N × this updates keep the paper's
+    /// ratio per transition.
+    pub ae_updates_per_transition: f64,
+    /// Latent actor/critic updates per real transition (§V: 15 per timestep).
+    pub latent_updates_per_transition: f64,
+    /// Updates start once a buffer holds this many transitions (not in the paper: one minibatch).
+    pub learning_starts: usize,
+    /// Weight of r_int in the reward the critic learns, r = r_ext + w·r_int (ICAC: 1).
+    pub intrinsic_weight: f32,
+    /// Checkpoint every K finished episodes (and at the end).
+    pub checkpoint_every: usize,
+    /// Worker threads for physics and CPU rendering (0 = all cores).
+    pub threads: usize,
+    pub cacla: CaclaConfig,
+    pub per: PerConfig,
+    pub world_model: WorldModelConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            envs: 8,
+            episodes: 10_000,
+            variant: ImaginationKind::La,
+            exploration_sigma: 0.35,
+            batch: 64,
+            pixel_buffer: 60_000,
+            latent_buffer: 200_000,
+            ae_updates_per_transition: 1.0,
+            latent_updates_per_transition: 15.0,
+            learning_starts: 64,
+            intrinsic_weight: 1.0,
+            checkpoint_every: 100,
+            threads: 0,
+            cacla: CaclaConfig::default(),
+            per: PerConfig::default(),
+            world_model: WorldModelConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a config file; errors name the file and the field.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the config file {}", path.display()))?;
+        let cfg: Self = toml::from_str(&text)
+            .with_context(|| format!("invalid config file {}", path.display()))?;
+        cfg.validate()
+            .with_context(|| format!("invalid config file {}", path.display()))?;
+        Ok(cfg)
+    }
+
+    /// Range checks, naming the field.
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.envs >= 1, "`envs` must be at least 1");
+        ensure!(self.episodes >= 1, "`episodes` must be at least 1");
+        ensure!(
+            self.exploration_sigma >= 0.0 && self.exploration_sigma.is_finite(),
+            "`exploration_sigma` must be finite and >= 0"
+        );
+        ensure!(self.batch >= 1, "`batch` must be at least 1");
+        ensure!(
+            self.pixel_buffer >= self.batch && self.latent_buffer >= self.batch,
+            "`pixel_buffer` and `latent_buffer` must hold at least one `batch`"
+        );
+        for (name, v) in [
+            ("ae_updates_per_transition", self.ae_updates_per_transition),
+            (
+                "latent_updates_per_transition",
+                self.latent_updates_per_transition,
+            ),
+        ] {
+            ensure!(
+                v >= 0.0 && v.is_finite(),
+                "`{name}` must be finite and >= 0"
+            );
+        }
+        ensure!(
+            self.checkpoint_every >= 1,
+            "`checkpoint_every` must be >= 1"
+        );
+        let c = &self.cacla;
+        ensure!(
+            (0.0..=1.0).contains(&c.gamma),
+            "`cacla.gamma` must be in [0, 1]"
+        );
+        ensure!(c.tau > 0.0 && c.tau <= 1.0, "`cacla.tau` must be in (0, 1]");
+        ensure!(
+            c.lr_critic > 0.0 && c.lr_actor > 0.0,
+            "`cacla.lr_critic` and `cacla.lr_actor` must be > 0"
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.per.alpha) && (0.0..=1.0).contains(&self.per.beta0),
+            "`per.alpha` and `per.beta0` must be in [0, 1]"
+        );
+        self.world_model.validate()?;
+        Ok(())
+    }
+
+    /// The resolved config as TOML (written to `DIR/config.toml`).
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_unknown_fields_are_named() {
+        let c = TrainConfig::default();
+        c.validate().unwrap();
+        let back: TrainConfig = toml::from_str(&c.to_toml().unwrap()).unwrap();
+        assert_eq!(back, c);
+        let e = toml::from_str::<TrainConfig>("bach = 3")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bach"), "{e}");
+        let e = toml::from_str::<TrainConfig>("[cacla]\ngama = 0.9")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gama"), "{e}");
+        let bad = TrainConfig {
+            batch: 0,
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().to_string().contains("batch"));
+    }
+}

@@ -1,0 +1,518 @@
+//! Algorithm 2 (Deep ICAC + imagination) over N environments in lockstep, top to bottom.
+//!
+//! One iteration of [`Trainer::step`]:
+//! 1. encode the N current frames: φ_t = f(s_t);
+//! 2. act: a_t = clip(Ac(φ_t) + N(0, σ²)) (§V: σ = 0.35);
+//! 3. step the VecEnv (rapier), render s_{t+1} (the final frame where an episode ended);
+//! 4. encode φ_{t+1}; the world model observes (φ_t, a_t, r_ext, φ_{t+1}): ITM update, local-model
+//!    errors, LP, e_per → r_int (Eq. 6-8), and its 10 local-model steps (§V);
+//! 5. store the pixel transition in B_pixel and the latent one in B_latent, with r = r_ext + r_int;
+//! 6. imagine from (n_t, φ_t) for every environment (`la` / `static` / `none`, Algorithm 1) into
+//!    B_latent;
+//! 7. update: encoder/decoder/critic on minibatches of B_pixel (Eq. 5) and the critic head and
+//!    CACLA actor on minibatches of B_latent (Eq. 2-4), at the configured ratios per transition;
+//!    Polyak-average the target critic after each critic update;
+//! 8. account finished episodes: one row each in `metrics.csv`.
+//!
+//! Architecture Invariant: this is the only module that wires sim, render, world model,
+//! imagination and the learner together.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64;
+
+use crate::agent::cacla::{LatentBatch, Learner, PixelBatch};
+use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
+use crate::config::TrainConfig;
+use crate::gpu::ComputeDevice;
+use crate::imagination::{Imagination, ImaginedTransition};
+use crate::render::{Renderer, FRAME_LEN};
+use crate::scene::SceneSpec;
+use crate::sim::{env_seed, StepOutcome, VecEnv};
+use crate::world_model::{Action, Latent, StepInputs, WorldModel};
+
+/// Salt of the trainer's own RNG stream (exploration noise and replay sampling).
+const TRAINER_SEED_SALT: u64 = 0x7472_6169_6e65_7231;
+
+/// One finished episode, as written to `metrics.csv`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EpisodeRow {
+    pub episode: usize,
+    pub env: usize,
+    pub ext_return: f32,
+    pub int_return: f32,
+    pub success: bool,
+    pub toppled: bool,
+    pub steps: u32,
+    /// Imagined transitions made during this episode.
+    pub imagined: usize,
+    pub itm_nodes: usize,
+    pub wall_s: f64,
+}
+
+/// Per-environment running totals of the current episode.
+#[derive(Clone, Default)]
+struct Running {
+    int_return: f32,
+    imagined: usize,
+}
+
+/// The running means of the latest updates (written to `losses.csv`).
+#[derive(Clone, Debug, Default)]
+pub struct Losses {
+    pub rec: f32,
+    pub critic: f32,
+    pub latent_critic: f32,
+    pub actor: f32,
+    pub ae_updates: u64,
+    pub latent_updates: u64,
+}
+
+/// All the state of a training run.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    env: VecEnv,
+    renderer: Renderer,
+    pub learner: Learner,
+    pub world_model: WorldModel,
+    imagination: Imagination,
+    b_pixel: PixelReplay,
+    b_latent: LatentReplay,
+    rng: Pcg64,
+    /// s_t of every environment, `[N, 3, 32, 64]` u8.
+    frames: Vec<u8>,
+    running: Vec<Running>,
+    /// Update budgets carried over between steps (fractional ratios).
+    ae_budget: f64,
+    latent_budget: f64,
+    pub env_steps: u64,
+    pub episodes: usize,
+    pub losses: Losses,
+    started: Instant,
+}
+
+impl Trainer {
+    /// A fresh run: environments, renderer, networks, world model and buffers, all seeded.
+    pub fn new(cfg: TrainConfig, scene: &SceneSpec, device: &ComputeDevice) -> Result<Self> {
+        cfg.validate()?;
+        let n = cfg.envs;
+        let threads = if cfg.threads == 0 {
+            std::thread::available_parallelism().map_or(1, |t| t.get())
+        } else {
+            cfg.threads
+        };
+        let env = VecEnv::new(scene, n, cfg.seed, threads)?;
+        let mut renderer = Renderer::new(device, scene)?;
+        let burn_device = match device {
+            ComputeDevice::Cpu => burn::tensor::Device::flex(),
+            ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
+        };
+        let learner = Learner::new(cfg.cacla.clone(), &burn_device, cfg.seed);
+        let world_model = WorldModel::new(cfg.world_model.clone(), cfg.seed)?;
+        let imagination = Imagination::new(cfg.variant, &cfg.world_model, n, cfg.seed);
+        let mut frames = Vec::new();
+        env.render(&mut renderer, &mut frames)?;
+        Ok(Self {
+            b_pixel: PixelReplay::new(cfg.pixel_buffer, cfg.per.clone()),
+            b_latent: LatentReplay::new(cfg.latent_buffer, cfg.per.clone()),
+            rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 0)),
+            running: vec![Running::default(); n],
+            env,
+            renderer,
+            learner,
+            world_model,
+            imagination,
+            frames,
+            ae_budget: 0.0,
+            latent_budget: 0.0,
+            env_steps: 0,
+            episodes: 0,
+            losses: Losses::default(),
+            started: Instant::now(),
+            cfg,
+        })
+    }
+
+    /// β of PER, annealed over the run's episodes.
+    fn beta(&self) -> f64 {
+        self.cfg
+            .per
+            .beta(self.episodes as f64 / self.cfg.episodes as f64)
+    }
+
+    /// One lockstep of all N environments (steps 1-8 of the module doc); returns the episodes
+    /// that ended in it.
+    pub fn step(&mut self) -> Result<Vec<EpisodeRow>> {
+        let n = self.cfg.envs;
+        // 1. φ_t = f(s_t).
+        let phi = self.learner.encode(&self.frames)?;
+
+        // 2. a_t = clip(Ac(φ_t) + N(0, σ²)).
+        let mean = self.learner.act_mean(&phi)?;
+        let sigma = self.cfg.exploration_sigma;
+        let actions: Vec<Action> = mean
+            .iter()
+            .map(|m| {
+                std::array::from_fn(|k| {
+                    let z: f32 = self.rng.sample(StandardNormal);
+                    (m[k] + sigma * z).clamp(-1.0, 1.0)
+                })
+            })
+            .collect();
+
+        // 3. Physics; s_{t+1} is the new frame, or the final frame of an episode that ended.
+        let mut outs: Vec<StepOutcome> = Vec::with_capacity(n);
+        self.env.step(&actions, &mut outs);
+        let mut next_frames = Vec::new();
+        self.env.render(&mut self.renderer, &mut next_frames)?;
+        let mut s_next = next_frames.clone();
+        if outs.iter().any(|o| o.done) {
+            let mut finals = Vec::new();
+            self.env.render_final(&mut self.renderer, &mut finals)?;
+            for (e, o) in outs.iter().enumerate() {
+                if o.done {
+                    let r = e * FRAME_LEN..(e + 1) * FRAME_LEN;
+                    s_next[r.clone()].copy_from_slice(&finals[r]);
+                }
+            }
+        }
+
+        // 4. φ_{t+1}; the world model's update and r_int (Eq. 6-8).
+        let phi_next = self.learner.encode(&s_next)?;
+        let r_ext: Vec<f32> = outs.iter().map(|o| o.reward).collect();
+        let terminal: Vec<bool> = outs.iter().map(|o| o.terminal).collect();
+        let report = self.world_model.observe(&StepInputs {
+            phi: &phi,
+            action: &actions,
+            r_ext: &r_ext,
+            next_phi: &phi_next,
+            terminal: &terminal,
+        })?;
+
+        // 5. Store the real transitions, r = r_ext + w·r_int.
+        for e in 0..n {
+            let r = r_ext[e] + self.cfg.intrinsic_weight * report.r_int[e];
+            let fr = e * FRAME_LEN..(e + 1) * FRAME_LEN;
+            self.b_pixel.push(
+                &self.frames[fr.clone()],
+                actions[e],
+                r,
+                &s_next[fr],
+                terminal[e],
+            );
+            self.b_latent.push(LatentTransition {
+                phi: phi[e],
+                a: actions[e],
+                r,
+                phi_next: phi_next[e],
+                terminal: terminal[e],
+                imagined: false,
+            });
+            self.running[e].int_return += report.r_int[e];
+        }
+
+        // 6. Imagination from (n_t, φ_t) of every environment (Algorithm 1).
+        let starts: Vec<(u32, Latent)> = (0..n).map(|e| (report.nodes[e], phi[e])).collect();
+        let mut imagined: Vec<ImaginedTransition> = Vec::new();
+        let mut actor_err = None;
+        let learner = &self.learner;
+        self.imagination.rollouts(
+            &self.world_model,
+            &starts,
+            |latents: &[Latent]| match learner.act_mean(latents) {
+                Ok(a) => a,
+                Err(e) => {
+                    actor_err = Some(e);
+                    vec![[0.0; 2]; latents.len()]
+                }
+            },
+            &mut imagined,
+        );
+        if let Some(e) = actor_err {
+            return Err(e.context("the actor failed during imagination"));
+        }
+        for t in &imagined {
+            self.running[t.env as usize].imagined += 1;
+            self.b_latent.push(LatentTransition {
+                phi: t.phi,
+                a: t.action,
+                r: t.reward,
+                phi_next: t.next_phi,
+                terminal: false,
+                imagined: true,
+            });
+        }
+
+        // 7. Network updates at the configured ratios per real transition.
+        self.ae_budget += n as f64 * self.cfg.ae_updates_per_transition;
+        self.latent_budget += n as f64 * self.cfg.latent_updates_per_transition;
+        while self.ae_budget >= 1.0 && self.b_pixel.len() >= self.cfg.learning_starts {
+            self.ae_budget -= 1.0;
+            self.pixel_update()?;
+        }
+        while self.latent_budget >= 1.0 && self.b_latent.len() >= self.cfg.learning_starts {
+            self.latent_budget -= 1.0;
+            self.latent_update()?;
+        }
+        self.env_steps += n as u64;
+
+        // 8. Finished episodes.
+        let mut rows = Vec::new();
+        for (e, o) in outs.iter().enumerate() {
+            if o.done {
+                let run = std::mem::take(&mut self.running[e]);
+                rows.push(EpisodeRow {
+                    episode: self.episodes,
+                    env: e,
+                    ext_return: o.episode_return,
+                    int_return: run.int_return,
+                    success: o.success,
+                    toppled: o.toppled,
+                    steps: o.episode_steps,
+                    imagined: run.imagined,
+                    itm_nodes: self.world_model.nodes(),
+                    wall_s: self.started.elapsed().as_secs_f64(),
+                });
+                self.episodes += 1;
+            }
+        }
+        self.frames = next_frames;
+        Ok(rows)
+    }
+
+    /// One Eq. 5 update on a prioritized minibatch of B_pixel; new priorities |δ|.
+    fn pixel_update(&mut self) -> Result<()> {
+        let mut s = Sample::default();
+        let beta = self.beta();
+        self.b_pixel
+            .per
+            .sample(self.cfg.batch, beta, &mut self.rng, &mut s);
+        let b = &self.b_pixel;
+        let mut fs = Vec::with_capacity(s.index.len() * FRAME_LEN);
+        let mut fn_ = Vec::with_capacity(s.index.len() * FRAME_LEN);
+        for &i in &s.index {
+            fs.extend_from_slice(b.frame(i));
+            fn_.extend_from_slice(b.next_frame(i));
+        }
+        let a: Vec<[f32; 2]> = s.index.iter().map(|&i| b.action(i)).collect();
+        let r: Vec<f32> = s.index.iter().map(|&i| b.reward(i)).collect();
+        let t: Vec<bool> = s.index.iter().map(|&i| b.terminal(i)).collect();
+        let st = self
+            .learner
+            .pixel_update(&PixelBatch {
+                s: &fs,
+                s_next: &fn_,
+                a: &a,
+                r: &r,
+                terminal: &t,
+                weight: &s.weight,
+            })
+            .with_context(|| format!("pixel update after {} env steps", self.env_steps))?;
+        for (&i, &d) in s.index.iter().zip(&st.td_error) {
+            self.b_pixel.per.update(i, d);
+        }
+        self.learner.update_target();
+        let k = self.losses.ae_updates as f32;
+        self.losses.rec = (self.losses.rec * k + st.rec_loss) / (k + 1.0);
+        self.losses.critic = (self.losses.critic * k + st.critic_loss) / (k + 1.0);
+        self.losses.ae_updates += 1;
+        Ok(())
+    }
+
+    /// One latent critic + CACLA actor update on a prioritized minibatch of B_latent.
+    fn latent_update(&mut self) -> Result<()> {
+        let mut s = Sample::default();
+        let beta = self.beta();
+        self.b_latent
+            .per
+            .sample(self.cfg.batch, beta, &mut self.rng, &mut s);
+        let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| self.b_latent.get(i)).collect();
+        let phi: Vec<Latent> = ts.iter().map(|t| t.phi).collect();
+        let phi_next: Vec<Latent> = ts.iter().map(|t| t.phi_next).collect();
+        let a: Vec<[f32; 2]> = ts.iter().map(|t| t.a).collect();
+        let r: Vec<f32> = ts.iter().map(|t| t.r).collect();
+        let term: Vec<bool> = ts.iter().map(|t| t.terminal).collect();
+        let st = self
+            .learner
+            .latent_update(&LatentBatch {
+                phi: &phi,
+                phi_next: &phi_next,
+                a: &a,
+                r: &r,
+                terminal: &term,
+                weight: &s.weight,
+            })
+            .with_context(|| format!("latent update after {} env steps", self.env_steps))?;
+        for (&i, &d) in s.index.iter().zip(&st.td_error) {
+            self.b_latent.per.update(i, d);
+        }
+        self.learner.update_target();
+        let k = self.losses.latent_updates as f32;
+        self.losses.latent_critic = (self.losses.latent_critic * k + st.critic_loss) / (k + 1.0);
+        self.losses.actor = (self.losses.actor * k + st.actor_loss) / (k + 1.0);
+        self.losses.latent_updates += 1;
+        Ok(())
+    }
+
+    /// Seconds since the run started.
+    pub fn wall_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+}
+
+/// CSV writers of a run directory.
+pub struct RunFiles {
+    pub dir: PathBuf,
+    metrics: BufWriter<File>,
+    losses: BufWriter<File>,
+}
+
+impl RunFiles {
+    /// Creates `dir` and writes `config.toml`, and the headers of `metrics.csv` and `losses.csv`.
+    pub fn create(dir: &Path, cfg: &TrainConfig) -> Result<Self> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
+        let cp = dir.join("config.toml");
+        std::fs::write(&cp, cfg.to_toml()?)
+            .with_context(|| format!("cannot write {}", cp.display()))?;
+        let open = |name: &str, header: &str| -> Result<BufWriter<File>> {
+            let p = dir.join(name);
+            let mut f = BufWriter::new(
+                File::create(&p).with_context(|| format!("cannot create {}", p.display()))?,
+            );
+            writeln!(f, "{header}")?;
+            Ok(f)
+        };
+        Ok(Self {
+            metrics: open(
+                "metrics.csv",
+                "episode,env,ext_return,int_return,success,toppled,steps,imagined,itm_nodes,wall_s",
+            )?,
+            losses: open(
+                "losses.csv",
+                "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates",
+            )?,
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    pub fn episode(&mut self, r: &EpisodeRow) -> Result<()> {
+        writeln!(
+            self.metrics,
+            "{},{},{},{},{},{},{},{},{},{:.3}",
+            r.episode,
+            r.env,
+            r.ext_return,
+            r.int_return,
+            r.success as u8,
+            r.toppled as u8,
+            r.steps,
+            r.imagined,
+            r.itm_nodes,
+            r.wall_s
+        )?;
+        Ok(())
+    }
+
+    pub fn losses(&mut self, t: &Trainer) -> Result<()> {
+        let l = &t.losses;
+        writeln!(
+            self.losses,
+            "{},{},{},{},{},{},{},{}",
+            t.env_steps,
+            t.episodes,
+            l.rec,
+            l.critic,
+            l.latent_critic,
+            l.actor,
+            l.ae_updates,
+            l.latent_updates
+        )?;
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> Result<()> {
+        self.metrics.flush()?;
+        self.losses.flush()?;
+        Ok(())
+    }
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainSummary {
+    pub episodes: usize,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+    pub mean_ext_return: f64,
+    pub success_rate: f64,
+    pub itm_nodes: usize,
+}
+
+/// Runs a whole training job into `out`, with a progress bar when `progress` is set.
+pub fn run(
+    cfg: TrainConfig,
+    scene: &SceneSpec,
+    device: &ComputeDevice,
+    out: &Path,
+    progress: bool,
+) -> Result<TrainSummary> {
+    let mut files = RunFiles::create(out, &cfg)?;
+    let mut t = Trainer::new(cfg, scene, device)?;
+    let bar = if progress {
+        indicatif::ProgressBar::new(t.cfg.episodes as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} episodes {elapsed_precise} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let (mut sum_ret, mut successes, mut recent) = (0f64, 0usize, Vec::new());
+    while t.episodes < t.cfg.episodes {
+        let rows = t.step()?;
+        for r in &rows {
+            if r.episode >= t.cfg.episodes {
+                continue;
+            }
+            files.episode(r)?;
+            sum_ret += r.ext_return as f64;
+            successes += r.success as usize;
+            recent.push(r.success);
+        }
+        if !rows.is_empty() {
+            files.losses(&t)?;
+            files.flush()?;
+            let last: Vec<&bool> = recent.iter().rev().take(100).collect();
+            let rate = last.iter().filter(|&&&s| s).count() as f64 / last.len().max(1) as f64;
+            bar.set_position(t.episodes.min(t.cfg.episodes) as u64);
+            bar.set_message(format!(
+                "success(100) {:.0}%  {:.1} steps/s  nodes {}",
+                100.0 * rate,
+                t.env_steps as f64 / t.wall_s(),
+                t.world_model.nodes()
+            ));
+        }
+    }
+    bar.finish();
+    files.flush()?;
+    let eps = t.cfg.episodes;
+    Ok(TrainSummary {
+        episodes: eps,
+        env_steps: t.env_steps,
+        wall_s: t.wall_s(),
+        env_steps_per_s: t.env_steps as f64 / t.wall_s(),
+        mean_ext_return: sum_ret / eps as f64,
+        success_rate: successes as f64 / eps as f64,
+        itm_nodes: t.world_model.nodes(),
+    })
+}
