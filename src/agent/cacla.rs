@@ -86,6 +86,16 @@ pub struct UpdateStats {
     pub positive: usize,
 }
 
+/// A learner's state as burnpack blobs (see [`Learner::to_bytes`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerBytes {
+    pub net: Vec<u8>,
+    pub actor: Vec<u8>,
+    pub target: Vec<u8>,
+    pub net_opt: Vec<u8>,
+    pub actor_opt: Vec<u8>,
+}
+
 /// The networks, their optimisers and the target critic.
 pub struct Learner {
     pub cfg: CaclaConfig,
@@ -250,6 +260,80 @@ impl Learner {
         })
     }
 
+    /// Everything the learner knows, as named burnpack blobs: the online networks, the target
+    /// copy and both Adam states (for checkpoints).
+    pub fn to_bytes(&self) -> Result<LearnerBytes> {
+        let e = |what: &str, err: burn::store::RecordError| {
+            anyhow::anyhow!("cannot serialise the {what}: {err:?}")
+        };
+        Ok(LearnerBytes {
+            net: self
+                .net
+                .clone()
+                .into_record()
+                .into_bytes()
+                .map_err(|x| e("networks", x))?
+                .to_vec(),
+            actor: self
+                .actor
+                .clone()
+                .into_record()
+                .into_bytes()
+                .map_err(|x| e("actor", x))?
+                .to_vec(),
+            target: self
+                .target
+                .clone()
+                .into_record()
+                .into_bytes()
+                .map_err(|x| e("target", x))?
+                .to_vec(),
+            net_opt: self
+                .net_opt
+                .into_bytes()
+                .map_err(|x| e("critic optimiser", x))?
+                .to_vec(),
+            actor_opt: self
+                .actor_opt
+                .into_bytes()
+                .map_err(|x| e("actor optimiser", x))?
+                .to_vec(),
+        })
+    }
+
+    /// A learner on `device` restored from [`Self::to_bytes`].
+    pub fn from_bytes(cfg: CaclaConfig, device: &Device, b: &LearnerBytes) -> Result<Self> {
+        use burn::store::ModuleRecord;
+        use burn::tensor::Bytes;
+        let mut l = Self::new(cfg, device, 0);
+        let rec = |what: &str, v: &[u8]| {
+            ModuleRecord::from_bytes(Bytes::from_bytes_vec(v.to_vec()))
+                .map_err(|err| anyhow::anyhow!("the checkpoint's {what} is unreadable: {err:?}"))
+        };
+        let load = |what: &str, err: burn::store::RecordError| {
+            anyhow::anyhow!("the checkpoint's {what} does not fit the networks: {err:?}")
+        };
+        l.net = l
+            .net
+            .try_load_record(rec("networks", &b.net)?)
+            .map_err(|x| load("networks", x))?;
+        l.actor = l
+            .actor
+            .try_load_record(rec("actor", &b.actor)?)
+            .map_err(|x| load("actor", x))?;
+        l.target = l
+            .target
+            .try_load_record(rec("target", &b.target)?)
+            .map_err(|x| load("target", x))?;
+        l.net_opt = adam(l.cfg.adam_eps)
+            .from_bytes(Bytes::from_bytes_vec(b.net_opt.clone()))
+            .map_err(|x| load("critic optimiser", x))?;
+        l.actor_opt = adam(l.cfg.adam_eps)
+            .from_bytes(Bytes::from_bytes_vec(b.actor_opt.clone()))
+            .map_err(|x| load("actor optimiser", x))?;
+        Ok(l)
+    }
+
     /// θ′ ← τθ + (1−τ)θ′ for the target encoder and critic.
     pub fn update_target(&mut self) {
         self.target = polyak_update(self.target.clone(), &self.net.valid(), self.cfg.tau);
@@ -343,6 +427,45 @@ mod tests {
             let dist = |x: &[f32; 2]| (x[0] - 0.9).abs() + (x[1] + 0.9).abs();
             assert!(dist(f) < dist(b) - 0.01, "{b:?} -> {f:?}");
         }
+    }
+
+    /// Save → load gives a learner that acts, values and learns exactly like the original.
+    #[test]
+    fn a_restored_learner_continues_bit_identically() {
+        let d = Device::flex();
+        let mut a = Learner::new(CaclaConfig::default(), &d, 4);
+        let phi: Vec<_> = (0..6).map(one_hot).collect();
+        let run = |l: &mut Learner| {
+            for _ in 0..3 {
+                l.latent_update(&LatentBatch {
+                    phi: &phi,
+                    phi_next: &phi,
+                    a: &[[0.3, -0.2]; 6],
+                    r: &[1.0, -1.0, 0.5, 2.0, 0.0, 1.0],
+                    terminal: &[false; 6],
+                    weight: &[1.0; 6],
+                })
+                .unwrap();
+                l.update_target();
+            }
+            (l.act_mean(&phi).unwrap(), l.value(&phi).unwrap())
+        };
+        run(&mut a);
+        let bytes = a.to_bytes().unwrap();
+        let mut b = Learner::from_bytes(CaclaConfig::default(), &d, &bytes).unwrap();
+        assert_eq!(b.act_mean(&phi).unwrap(), a.act_mean(&phi).unwrap());
+        assert_eq!(
+            run(&mut a),
+            run(&mut b),
+            "Adam state or targets differ after a restore"
+        );
+        let mut broken = bytes.clone();
+        broken.actor.truncate(10);
+        let e = Learner::from_bytes(CaclaConfig::default(), &d, &broken)
+            .err()
+            .expect("a truncated actor must not load")
+            .to_string();
+        assert!(e.contains("actor"), "{e}");
     }
 
     #[test]
