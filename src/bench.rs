@@ -141,3 +141,104 @@ fn warmed_env(
     }
     Ok((env, policy))
 }
+
+/// Learner updates/s on `device`: Eq. 5 (encoder, decoder, critic) at batch `batch` on real
+/// frames (`learner-ae`), and the latent critic + CACLA actor step (`learner-latent`).
+pub fn learner(
+    scene: &SceneSpec,
+    device: &crate::gpu::ComputeDevice,
+    batch: usize,
+    seconds: f64,
+    seed: u64,
+) -> anyhow::Result<Vec<serde_json::Value>> {
+    use crate::agent::cacla::{CaclaConfig, LatentBatch, Learner, PixelBatch};
+    let burn_device = match device {
+        crate::gpu::ComputeDevice::Cpu => burn::tensor::Device::flex(),
+        crate::gpu::ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (env, _) = warmed_env(scene, batch, threads, seed, 3)?;
+    let mut frames = Vec::new();
+    env.render_cpu(&CpuRenderer::new(scene), &mut frames);
+    let mut l = Learner::new(CaclaConfig::default(), &burn_device, seed);
+    let (a, r, t, w) = (
+        vec![[0.1f32, -0.2]; batch],
+        vec![0.5f32; batch],
+        vec![false; batch],
+        vec![1.0f32; batch],
+    );
+    let pb = PixelBatch {
+        s: &frames,
+        s_next: &frames,
+        a: &a,
+        r: &r,
+        terminal: &t,
+        weight: &w,
+    };
+    let phi = l.encode(&frames)?;
+    let lb = LatentBatch {
+        phi: &phi,
+        phi_next: &phi,
+        a: &a,
+        r: &r,
+        terminal: &t,
+        weight: &w,
+    };
+    let mut lines = Vec::new();
+    for (name, ae) in [("learner-ae", true), ("learner-latent", false)] {
+        let step = |l: &mut Learner| -> anyhow::Result<()> {
+            if ae {
+                l.pixel_update(&pb)?;
+            } else {
+                l.latent_update(&lb)?;
+            }
+            l.update_target();
+            Ok(())
+        };
+        step(&mut l)?; // warm up
+        let (mut n, t0) = (0u64, Instant::now());
+        while t0.elapsed().as_secs_f64() < seconds || n == 0 {
+            step(&mut l)?;
+            n += 1;
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        lines.push(json!({
+            "name": name,
+            "batch": batch,
+            "threads": threads,
+            "device": device.describe(),
+            "per_s": n as f64 / secs,
+            "ms_per_update": secs / n as f64 * 1e3,
+        }));
+    }
+    Ok(lines)
+}
+
+/// End-to-end environment steps/s of Algorithm 2 (`lagrasp train`'s loop) at the configured
+/// update ratios, measured after a warm-up that fills the buffers past `learning_starts`.
+pub fn train(
+    scene: &SceneSpec,
+    device: &crate::gpu::ComputeDevice,
+    cfg: crate::config::TrainConfig,
+    seconds: f64,
+) -> anyhow::Result<serde_json::Value> {
+    let mut t = crate::train::Trainer::new(cfg.clone(), scene, device)?;
+    while t.env_steps < cfg.learning_starts as u64 + cfg.envs as u64 {
+        t.step()?;
+    }
+    let (s0, t0) = (t.env_steps, Instant::now());
+    while t0.elapsed().as_secs_f64() < seconds || t.env_steps == s0 {
+        t.step()?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    Ok(json!({
+        "name": "train",
+        "envs": cfg.envs,
+        "threads": cfg.threads,
+        "variant": cfg.variant,
+        "device": device.describe(),
+        "ae_updates_per_transition": cfg.ae_updates_per_transition,
+        "latent_updates_per_transition": cfg.latent_updates_per_transition,
+        "per_s": (t.env_steps - s0) as f64 / secs,
+    }))
+}

@@ -172,6 +172,10 @@ enum BenchKind {
     LocalModels,
     /// Nearest-node queries/s of the ITM (one thread; printed once).
     Itm,
+    /// Learner updates/s at batch 64: `learner-ae` (Eq. 5) and `learner-latent` (critic + CACLA).
+    Learner,
+    /// End-to-end environment steps/s of Algorithm 2 at the paper's update ratios.
+    Train,
 }
 
 fn threads_or_all(t: usize) -> usize {
@@ -382,11 +386,13 @@ fn main() -> Result<()> {
             let scene = SceneSpec::load_or_default(scene.as_deref())?;
             // Only `local-models` honours --device (the render benches name their path).
             let dev = match what {
-                BenchKind::LocalModels => device.resolve()?,
+                BenchKind::LocalModels | BenchKind::Learner | BenchKind::Train => {
+                    device.resolve()?
+                }
                 _ => ComputeDevice::Cpu,
             };
             let threads = match what {
-                BenchKind::Itm | BenchKind::RenderGpu => vec![1],
+                BenchKind::Itm | BenchKind::RenderGpu | BenchKind::Learner => vec![1],
                 BenchKind::LocalModels if dev.is_gpu() => vec![1],
                 _ => threads,
             };
@@ -413,6 +419,19 @@ fn main() -> Result<()> {
                         ],
                     },
                     BenchKind::Itm => vec![wmb::itm_nearest(nodes, seconds, seed)],
+                    BenchKind::Learner => lagrasp::bench::learner(&scene, &dev, 64, seconds, seed)?
+                        .into_iter()
+                        .map(Ok)
+                        .collect(),
+                    BenchKind::Train => {
+                        let cfg = lagrasp::config::TrainConfig {
+                            envs,
+                            seed,
+                            threads: t,
+                            ..Default::default()
+                        };
+                        vec![lagrasp::bench::train(&scene, &dev, cfg, seconds)]
+                    }
                     BenchKind::RenderGpu => {
                         let ctx = lagrasp::gpu::GpuContext::shared(true)?;
                         if ctx.is_software() {
