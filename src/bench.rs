@@ -20,9 +20,15 @@ pub fn physics(
     threads: usize,
     seconds: f64,
     seed: u64,
+    schedule: crate::sim::Schedule,
 ) -> anyhow::Result<serde_json::Value> {
-    let (mut env, mut policy) = warmed_env(scene, envs, threads, seed, 10)?;
+    let (mut env, mut policy) = warmed_env(scene, envs, threads, seed, 0)?;
+    env.schedule = schedule;
     let (mut actions, mut outs) = (Vec::new(), Vec::new());
+    for _ in 0..10 {
+        policy.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+    }
     for w in env.worlds_mut() {
         w.profile = true;
         w.physics_nanos = 0;
@@ -47,6 +53,7 @@ pub fn physics(
     let agent_thread_s = stepping * threads as f64;
     Ok(json!({
         "name": "physics",
+        "schedule": format!("{schedule:?}").to_lowercase(),
         "envs": envs,
         "threads": threads,
         "per_s": agent_steps as f64 / stepping,

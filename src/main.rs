@@ -153,6 +153,9 @@ enum Cmd {
         /// Queries per batched evaluation (`local-models`).
         #[arg(long, default_value_t = 4096)]
         batch: usize,
+        /// `physics`: how worlds are shared among threads (`stealing` or `pinned`).
+        #[arg(long, default_value = "stealing")]
+        schedule: ScheduleArg,
         /// `local-models`: the CPU path or the GPU twin.
         #[command(flatten)]
         device: DeviceArgs,
@@ -176,6 +179,12 @@ enum BenchKind {
     Learner,
     /// End-to-end environment steps/s of Algorithm 2 at the paper's update ratios.
     Train,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ScheduleArg {
+    Stealing,
+    Pinned,
 }
 
 fn threads_or_all(t: usize) -> usize {
@@ -380,6 +389,7 @@ fn main() -> Result<()> {
             json,
             nodes,
             batch,
+            schedule,
             device,
         } => {
             use lagrasp::world_model::bench as wmb;
@@ -400,7 +410,11 @@ fn main() -> Result<()> {
                 let t = threads_or_all(t);
                 let vs = match what {
                     BenchKind::Physics => {
-                        vec![lagrasp::bench::physics(&scene, envs, t, seconds, seed)]
+                        let sch = match schedule {
+                            ScheduleArg::Stealing => lagrasp::sim::Schedule::Stealing,
+                            ScheduleArg::Pinned => lagrasp::sim::Schedule::Pinned,
+                        };
+                        vec![lagrasp::bench::physics(&scene, envs, t, seconds, seed, sch)]
                     }
                     BenchKind::RenderCpu => {
                         vec![lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)]

@@ -7,7 +7,7 @@ use lagrasp::eval::run_episodes;
 use lagrasp::policy::{scripted_action, BaselinePolicy};
 use lagrasp::render::cpu::CpuRenderer;
 use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML};
-use lagrasp::sim::{GraspWorld, Phase, VecEnv};
+use lagrasp::sim::{GraspWorld, Phase, Schedule, VecEnv};
 
 fn scene() -> Arc<SceneSpec> {
     Arc::new(SceneSpec::default_scene())
@@ -164,8 +164,9 @@ fn auto_reset_starts_a_new_episode_in_the_same_call() {
 fn same_seed_gives_bit_identical_frames_and_rewards_on_1_and_2_threads() {
     let sc = SceneSpec::default_scene();
     let renderer = CpuRenderer::new(&sc);
-    let run = |threads: usize| {
+    let run = |threads: usize, schedule: Schedule| {
         let mut env = VecEnv::new(&sc, 5, 42, threads).unwrap();
+        env.schedule = schedule;
         let mut pol = BaselinePolicy::parse("random", 5, 42).unwrap();
         let (mut actions, mut outs, mut frames) = (Vec::new(), Vec::new(), Vec::new());
         let mut log: Vec<(Vec<u8>, Vec<u32>)> = Vec::new();
@@ -178,10 +179,12 @@ fn same_seed_gives_bit_identical_frames_and_rewards_on_1_and_2_threads() {
         }
         log
     };
-    let (a, b) = (run(1), run(2));
-    for (t, (x, y)) in a.iter().zip(&b).enumerate() {
-        assert!(x.0 == y.0, "frames differ at step {t}");
-        assert_eq!(x.1, y.1, "rewards differ at step {t}");
+    let a = run(1, Schedule::Stealing);
+    for b in [run(2, Schedule::Stealing), run(2, Schedule::Pinned)] {
+        for (t, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert!(x.0 == y.0, "frames differ at step {t}");
+            assert_eq!(x.1, y.1, "rewards differ at step {t}");
+        }
     }
     // And a different seed gives a different world.
     let mut other = VecEnv::new(&sc, 5, 43, 1).unwrap();

@@ -35,6 +35,19 @@ pub struct VecEnv {
     /// Primitives of each world's last state before an auto-reset (valid where `done`).
     final_prims: Vec<Primitive>,
     per_env: usize,
+    /// How worlds are shared among threads (see [`Schedule`]).
+    pub schedule: Schedule,
+}
+
+/// How [`VecEnv::step`] shares the worlds among its threads. Results are bit-identical either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Schedule {
+    /// Eight contiguous chunks per thread, balanced by rayon's work stealing (the default).
+    #[default]
+    Stealing,
+    /// One contiguous block per thread, always the same thread for the same worlds (no
+    /// stealing; each world's allocations stay on one thread's heap).
+    Pinned,
 }
 
 impl VecEnv {
@@ -58,6 +71,7 @@ impl VecEnv {
             worlds,
             pool,
             per_env,
+            schedule: Schedule::default(),
         };
         env.refresh_primitives();
         Ok(env)
@@ -116,27 +130,58 @@ impl VecEnv {
         );
         out.clear();
         out.resize(self.worlds.len(), StepOutcome::default());
-        let chunk = self.chunk();
         let per = self.per_env;
+        let step_chunk = |ws: &mut [GraspWorld],
+                          acts: &[[f32; 2]],
+                          outs: &mut [StepOutcome],
+                          fin: &mut [Primitive]| {
+            for (k, (w, a)) in ws.iter_mut().zip(acts).enumerate() {
+                let o = w.step(*a);
+                if o.done {
+                    w.primitives(&mut fin[k * per..(k + 1) * per]);
+                    w.reset();
+                }
+                outs[k] = o;
+            }
+        };
         let worlds = &mut self.worlds;
         let final_prims = &mut self.final_prims;
-        self.pool.install(|| {
-            worlds
-                .par_chunks_mut(chunk)
-                .zip(actions.par_chunks(chunk))
-                .zip(out.par_chunks_mut(chunk))
-                .zip(final_prims.par_chunks_mut(chunk * per))
-                .for_each(|(((ws, acts), outs), fin)| {
-                    for (k, (w, a)) in ws.iter_mut().zip(acts).enumerate() {
-                        let o = w.step(*a);
-                        if o.done {
-                            w.primitives(&mut fin[k * per..(k + 1) * per]);
-                            w.reset();
-                        }
-                        outs[k] = o;
+        match self.schedule {
+            Schedule::Stealing => {
+                let chunk = worlds
+                    .len()
+                    .div_ceil(8 * self.pool.current_num_threads())
+                    .max(1);
+                self.pool.install(|| {
+                    worlds
+                        .par_chunks_mut(chunk)
+                        .zip(actions.par_chunks(chunk))
+                        .zip(out.par_chunks_mut(chunk))
+                        .zip(final_prims.par_chunks_mut(chunk * per))
+                        .for_each(|(((ws, acts), outs), fin)| step_chunk(ws, acts, outs, fin));
+                });
+            }
+            Schedule::Pinned => {
+                let block = worlds
+                    .len()
+                    .div_ceil(self.pool.current_num_threads())
+                    .max(1);
+                let blocks: Vec<_> = worlds
+                    .chunks_mut(block)
+                    .zip(actions.chunks(block))
+                    .zip(out.chunks_mut(block))
+                    .zip(final_prims.chunks_mut(block * per))
+                    .map(|(((ws, acts), outs), fin)| std::sync::Mutex::new((ws, acts, outs, fin)))
+                    .collect();
+                self.pool.broadcast(|ctx| {
+                    if let Some(b) = blocks.get(ctx.index()) {
+                        let mut g = b.lock().expect("one thread per block");
+                        let (ws, acts, outs, fin) = &mut *g;
+                        step_chunk(ws, acts, outs, fin);
                     }
                 });
-        });
+            }
+        }
         self.refresh_primitives();
     }
 
