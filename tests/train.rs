@@ -1,0 +1,72 @@
+//! Training end to end on the CPU: a short run writes its files with finite losses.
+
+use lagrasp::config::TrainConfig;
+use lagrasp::gpu::ComputeDevice;
+use lagrasp::scene::SceneSpec;
+
+/// A small, fast configuration: the paper's networks and world model, fewer pixel updates.
+pub fn small_config(seed: u64) -> TrainConfig {
+    TrainConfig {
+        seed,
+        envs: 4,
+        episodes: 8,
+        batch: 16,
+        pixel_buffer: 400,
+        latent_buffer: 4000,
+        ae_updates_per_transition: 0.05,
+        latent_updates_per_transition: 1.0,
+        learning_starts: 16,
+        checkpoint_every: 4,
+        threads: 2,
+        ..Default::default()
+    }
+}
+
+fn read_csv(path: &std::path::Path) -> Vec<Vec<String>> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect()
+}
+
+#[test]
+fn a_short_cpu_run_writes_metrics_and_finite_losses() {
+    let dir = std::env::temp_dir().join(format!("lagrasp-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = small_config(3);
+    let s = lagrasp::train::run(
+        cfg.clone(),
+        &SceneSpec::default_scene(),
+        &ComputeDevice::Cpu,
+        &dir,
+        false,
+    )
+    .unwrap();
+    assert_eq!(s.episodes, 8);
+    assert!(s.env_steps >= 8, "{s:?}");
+    let back = TrainConfig::load(&dir.join("config.toml")).unwrap();
+    assert_eq!(back, cfg);
+    let rows = read_csv(&dir.join("metrics.csv"));
+    assert_eq!(rows.len(), 8);
+    for r in &rows {
+        assert_eq!(r.len(), 10);
+        let steps: u32 = r[6].parse().unwrap();
+        assert!((1..=50).contains(&steps));
+        let ret: f32 = r[2].parse().unwrap();
+        assert!([-10.0, 0.0, 10.0].contains(&ret), "ext return {ret}");
+        let r_int: f32 = r[3].parse().unwrap();
+        assert!(r_int.is_finite() && r_int.abs() <= steps as f32, "r_int sum {r_int}");
+    }
+    let losses = read_csv(&dir.join("losses.csv"));
+    assert!(!losses.is_empty());
+    let last = losses.last().unwrap();
+    let ae_updates: u64 = last[6].parse().unwrap();
+    let latent_updates: u64 = last[7].parse().unwrap();
+    assert!(ae_updates > 0 && latent_updates > 0, "{last:?}");
+    for v in &last[2..6] {
+        let x: f32 = v.parse().unwrap();
+        assert!(x.is_finite() && x >= 0.0, "loss {x}");
+    }
+}
