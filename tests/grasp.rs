@@ -239,3 +239,35 @@ fn malformed_scene_files_give_errors_that_name_the_file_and_field() {
     assert!(err.contains("absent.toml"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_restored_vecenv_continues_bit_identically_mid_episode() {
+    let sc = SceneSpec::default_scene();
+    let renderer = CpuRenderer::new(&sc);
+    let mut env = VecEnv::new(&sc, 6, 77, 2).unwrap();
+    let mut pol = BaselinePolicy::parse("random", 6, 77).unwrap();
+    let (mut actions, mut outs) = (Vec::new(), Vec::new());
+    for _ in 0..23 {
+        pol.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+    }
+    let snaps = env.snapshots();
+    assert!(snaps.iter().any(|s| !s.actions.is_empty()), "mid-episode");
+    let mut copy = VecEnv::restore(&sc, &snaps, 1).unwrap();
+    assert_eq!(copy.snapshots(), snaps);
+    let (mut fa, mut fb, mut outs_b) = (Vec::new(), Vec::new(), Vec::new());
+    for t in 0..40 {
+        env.render_cpu(&renderer, &mut fa);
+        copy.render_cpu(&renderer, &mut fb);
+        assert!(fa == fb, "frames differ {t} steps after the restore");
+        pol.act(&env, &mut actions);
+        env.step(&actions, &mut outs);
+        copy.step(&actions, &mut outs_b);
+        let ra: Vec<u32> = outs.iter().map(|o| o.reward.to_bits()).collect();
+        let rb: Vec<u32> = outs_b.iter().map(|o| o.reward.to_bits()).collect();
+        assert_eq!(ra, rb, "rewards differ {t} steps after the restore");
+        let da: Vec<bool> = outs.iter().map(|o| o.done).collect();
+        let db: Vec<bool> = outs_b.iter().map(|o| o.done).collect();
+        assert_eq!(da, db);
+    }
+}

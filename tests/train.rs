@@ -57,7 +57,10 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
         let ret: f32 = r[2].parse().unwrap();
         assert!([-10.0, 0.0, 10.0].contains(&ret), "ext return {ret}");
         let r_int: f32 = r[3].parse().unwrap();
-        assert!(r_int.is_finite() && r_int.abs() <= steps as f32, "r_int sum {r_int}");
+        assert!(
+            r_int.is_finite() && r_int.abs() <= steps as f32,
+            "r_int sum {r_int}"
+        );
     }
     let losses = read_csv(&dir.join("losses.csv"));
     assert!(!losses.is_empty());

@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
-use super::world::{GraspWorld, StepOutcome};
+use super::world::{GraspWorld, StepOutcome, WorldSnapshot};
 use crate::render::{cpu::CpuRenderer, Primitive, Renderer, FRAME_LEN};
 use crate::scene::SceneSpec;
 
@@ -183,6 +183,33 @@ impl VecEnv {
             }
         }
         self.refresh_primitives();
+    }
+
+    /// Every world's [`WorldSnapshot`] (for checkpoints).
+    pub fn snapshots(&self) -> Vec<WorldSnapshot> {
+        self.worlds.iter().map(GraspWorld::snapshot).collect()
+    }
+
+    /// A VecEnv rebuilt from [`Self::snapshots`]: bit-identical to the one they were taken from.
+    pub fn restore(
+        scene: &SceneSpec,
+        snaps: &[WorldSnapshot],
+        threads: usize,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(!snaps.is_empty(), "a VecEnv snapshot holds no worlds");
+        let mut env = Self::new(scene, 1, 0, threads)?;
+        let scene = Arc::new(scene.clone());
+        env.worlds = env.pool.install(|| {
+            snaps
+                .par_iter()
+                .map(|s| GraspWorld::restore(scene.clone(), s))
+                .collect()
+        });
+        let n = env.worlds.len();
+        env.prims = vec![Primitive::default(); n * env.per_env];
+        env.final_prims = vec![Primitive::default(); n * env.per_env];
+        env.refresh_primitives();
+        Ok(env)
     }
 
     /// Resets every environment to a new episode.

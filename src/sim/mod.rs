@@ -8,4 +8,4 @@ pub mod batch;
 pub mod world;
 
 pub use batch::{env_seed, Schedule, VecEnv};
-pub use world::{GraspWorld, Phase, PrivilegedState, StepOutcome, TraceRow};
+pub use world::{GraspWorld, Phase, PrivilegedState, StepOutcome, TraceRow, WorldSnapshot};

@@ -119,6 +119,22 @@ pub struct GraspWorld {
     pub profile: bool,
     pub physics_nanos: u64,
     trace: Option<Vec<TraceRow>>,
+    /// Where this episode's glass stands: (shoulder angle [deg], radius [m]).
+    episode_glass: (f32, f32),
+    /// The actions of this episode so far (a snapshot replays them).
+    episode_actions: Vec<[f32; 2]>,
+}
+
+/// What it takes to rebuild a world exactly, mid-episode: the episode's glass position and its
+/// actions so far (replayed through rapier, which is deterministic), and the RNG after the
+/// episode's draws. Much smaller than rapier's own state, and it cannot drift from it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WorldSnapshot {
+    pub rng: Pcg64,
+    pub glass: (f32, f32),
+    pub actions: Vec<[f32; 2]>,
+    pub episodes: u64,
+    pub physics_steps: u64,
 }
 
 impl GraspWorld {
@@ -142,7 +158,33 @@ impl GraspWorld {
             profile: false,
             physics_nanos: 0,
             trace: None,
+            episode_glass: (glass_deg, radius),
+            episode_actions: Vec::new(),
         }
+    }
+
+    /// The world's state as a [`WorldSnapshot`].
+    pub fn snapshot(&self) -> WorldSnapshot {
+        WorldSnapshot {
+            rng: self.rng.clone(),
+            glass: self.episode_glass,
+            actions: self.episode_actions.clone(),
+            episodes: self.episodes,
+            physics_steps: self.physics_steps,
+        }
+    }
+
+    /// Rebuilds the world of a [`WorldSnapshot`]: the episode's start, then its actions.
+    pub fn restore(scene: Arc<SceneSpec>, snap: &WorldSnapshot) -> Self {
+        let mut w = Self::new(scene, 0);
+        w.reset_with_glass(snap.glass.0, snap.glass.1);
+        for &a in &snap.actions {
+            w.step(a);
+        }
+        w.rng = snap.rng.clone();
+        w.episodes = snap.episodes;
+        w.physics_steps = snap.physics_steps;
+        w
     }
 
     /// A new episode: the glass at a fresh random graspable position, the arm at its start.
@@ -155,6 +197,8 @@ impl GraspWorld {
     /// from the shoulder axis (tests and scripted scenarios).
     pub fn reset_with_glass(&mut self, glass_deg: f32, radius: f32) {
         let (phys, parts) = build(&self.scene, glass_deg, radius);
+        self.episode_glass = (glass_deg, radius);
+        self.episode_actions.clear();
         self.phys = phys;
         self.parts = parts;
         self.shoulder_target = self.scene.arm.start_deg.to_radians();
@@ -208,6 +252,7 @@ impl GraspWorld {
         );
         let steps_before = self.physics_steps;
         let mut out = StepOutcome::default();
+        self.episode_actions.push(action);
 
         let target =
             (self.shoulder_target + (sc.arm.max_step_deg * a_shoulder).to_radians()).clamp(lo, hi);
