@@ -60,11 +60,19 @@ pub struct ImaginedTransition {
 }
 
 /// Rollout settings and one RNG per environment.
+///
+/// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `imagination`): the kind, D_max, σ
+/// and every environment's RNG state, so a loaded one draws the same rollouts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Imagination {
     kind: ImaginationKind,
     d_max: usize,
     actor_sigma: f32,
     rngs: Vec<Pcg64>,
+}
+
+impl crate::checkpoint::Checkpoint for Imagination {
+    const KIND: &'static str = "imagination";
 }
 
 /// Mixed into the master seed for the imagination RNG streams.
@@ -85,6 +93,11 @@ impl Imagination {
 
     pub fn kind(&self) -> ImaginationKind {
         self.kind
+    }
+
+    /// The number of environments (one RNG each).
+    pub fn envs(&self) -> usize {
+        self.rngs.len()
     }
 
     /// Rolls out from `starts[e]` = (n, φ_t) of every environment e (`starts.len()` must equal
@@ -313,6 +326,43 @@ mod tests {
             .rollouts(&wm2, &starts, zero_actor, &mut out);
         assert!(d.iter().sum::<u32>() > 0, "{d:?}");
         assert!(d.iter().all(|&x| x <= 7));
+    }
+
+    /// After save → load of the world model and the imagination, rollouts continue exactly as
+    /// the never-saved pair's.
+    #[test]
+    fn a_loaded_imagination_rolls_out_identically() {
+        use crate::checkpoint::Checkpoint;
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        let wm = trained(400, cfg.clone());
+        let starts: Vec<_> = (0..6)
+            .map(|e| (0, [0.07 * e as f32 % 0.5; LATENT_DIM]))
+            .collect();
+        let actor = |b: &[Latent]| -> Vec<Action> { b.iter().map(|p| [p[0] - 0.25, p[1]]).collect() };
+        let mut im = Imagination::new(ImaginationKind::La, &cfg, 6, 3);
+        let mut out = Vec::new();
+        im.rollouts(&wm, &starts, actor, &mut out);
+        let dir = std::env::temp_dir().join(format!("lagrasp-im-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        im.save(dir.join("im.ckpt")).unwrap();
+        let mut im2 = Imagination::load(dir.join("im.ckpt")).unwrap();
+        assert_eq!(im2, im);
+        let wm2 = WorldModel::from_bytes(&wm.to_bytes().unwrap()).unwrap();
+        let mut total = 0;
+        for _ in 0..5 {
+            let (mut o1, mut o2) = (Vec::new(), Vec::new());
+            let d1 = im.rollouts(&wm, &starts, actor, &mut o1);
+            let d2 = im2.rollouts(&wm2, &starts, actor, &mut o2);
+            assert_eq!(d1, d2);
+            let bits = |o: &[ImaginedTransition]| bytemuck::cast_slice::<_, u32>(o).to_vec();
+            assert_eq!(bits(&o1), bits(&o2));
+            total += o1.len();
+        }
+        assert!(total > 0, "the rollouts imagine something");
+        assert_eq!(im, im2, "RNG states still equal");
     }
 
     #[test]

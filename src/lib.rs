@@ -4,6 +4,7 @@
 
 pub mod agent;
 pub mod bench;
+pub mod checkpoint;
 pub mod eval;
 pub mod gpu;
 pub mod imagination;

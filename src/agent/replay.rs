@@ -9,19 +9,82 @@
 //!
 //! [`SumTree`] holds p^α in a binary tree of sums (and of minima, for max_j w_j), so a draw and an
 //! update are O(log N). Frames are stored as u8 `[3, 32, 64]`, latents as f32, in flat arrays.
+//!
+//! Checkpoints (`crate::checkpoint`, kinds `pixel-replay` and `latent-replay`): storage, ring
+//! position, fill, max priority and the sum tree's leaves are saved (frames as raw bytes); the
+//! tree's inner sums and minima are rebuilt from the leaves, bit-identically (each inner node is
+//! always the f64 sum / min of its two children, whatever order the leaves were set in).
 
 use rand::Rng;
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Serialize, Serializer};
 
 use crate::render::FRAME_LEN;
 
 /// Binary sum tree (and min tree) over `capacity` leaves.
-#[derive(Clone, Debug)]
+///
+/// Serialised as its leaf count and leaves ([`SumTreeData`]); the inner nodes are rebuilt.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(try_from = "SumTreeData")]
 pub struct SumTree {
     /// Leaves start at `size` (a power of two); node k has children 2k and 2k+1.
     size: usize,
     sum: Vec<f64>,
     min: Vec<f64>,
+}
+
+/// What a serialised [`SumTree`] holds: the leaf count and the sum and min leaves.
+#[derive(Serialize, Deserialize)]
+pub struct SumTreeData {
+    size: usize,
+    sum_leaves: Vec<f64>,
+    min_leaves: Vec<f64>,
+}
+
+impl Serialize for SumTree {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct Leaves<'a> {
+            size: usize,
+            sum_leaves: &'a [f64],
+            min_leaves: &'a [f64],
+        }
+        Leaves {
+            size: self.size,
+            sum_leaves: &self.sum[self.size..],
+            min_leaves: &self.min[self.size..],
+        }
+        .serialize(s)
+    }
+}
+
+impl TryFrom<SumTreeData> for SumTree {
+    type Error = String;
+
+    /// Checks the leaves and rebuilds the inner sums and minima bottom-up.
+    fn try_from(d: SumTreeData) -> Result<Self, String> {
+        let size = d.size;
+        if !size.is_power_of_two() || d.sum_leaves.len() != size || d.min_leaves.len() != size {
+            return Err(format!(
+                "sum tree: {} and {} leaves for a tree of {size}",
+                d.sum_leaves.len(),
+                d.min_leaves.len()
+            ));
+        }
+        let ok = d.sum_leaves.iter().zip(&d.min_leaves).all(|(&s, &m)| {
+            s.is_finite() && s >= 0.0 && (m == s || (m == f64::INFINITY && s == 0.0))
+        });
+        if !ok {
+            return Err("sum tree: a leaf is negative, not finite or its min disagrees".into());
+        }
+        let mut t = Self::new(size);
+        t.sum[size..].copy_from_slice(&d.sum_leaves);
+        t.min[size..].copy_from_slice(&d.min_leaves);
+        for k in (1..size).rev() {
+            t.sum[k] = t.sum[2 * k] + t.sum[2 * k + 1];
+            t.min[k] = t.min[2 * k].min(t.min[2 * k + 1]);
+        }
+        Ok(t)
+    }
 }
 
 impl SumTree {
@@ -108,7 +171,8 @@ impl PerConfig {
 }
 
 /// The index logic of a prioritized ring buffer: which slot to write, which slots to sample.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(try_from = "PrioritizerData")]
 pub struct Prioritizer {
     cfg: PerConfig,
     tree: SumTree,
@@ -117,6 +181,45 @@ pub struct Prioritizer {
     next: usize,
     /// The largest p^α so far (new transitions enter with it).
     max_p: f64,
+}
+
+/// What a serialised [`Prioritizer`] holds: its fields, in the same order.
+#[derive(Deserialize)]
+pub struct PrioritizerData {
+    cfg: PerConfig,
+    tree: SumTree,
+    capacity: usize,
+    len: usize,
+    next: usize,
+    max_p: f64,
+}
+
+impl TryFrom<PrioritizerData> for Prioritizer {
+    type Error = String;
+
+    fn try_from(d: PrioritizerData) -> Result<Self, String> {
+        let ring_ok = d.capacity > 0
+            && d.len <= d.capacity
+            && d.next < d.capacity
+            && (d.len == d.capacity || d.next == d.len);
+        if !ring_ok || d.tree.size != d.capacity.next_power_of_two() {
+            return Err(format!(
+                "replay: capacity {}, fill {}, next slot {} and a tree of {} disagree",
+                d.capacity, d.len, d.next, d.tree.size
+            ));
+        }
+        if !(d.max_p.is_finite() && d.max_p > 0.0) {
+            return Err(format!("replay: max priority {} is not positive", d.max_p));
+        }
+        Ok(Self {
+            cfg: d.cfg,
+            tree: d.tree,
+            capacity: d.capacity,
+            len: d.len,
+            next: d.next,
+            max_p: d.max_p,
+        })
+    }
 }
 
 /// A sampled minibatch: slot indices and their normalised importance weights.
@@ -200,13 +303,60 @@ impl Prioritizer {
 }
 
 /// B_pixel: (s, a, r, s′, terminal), frames as u8.
+///
+/// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `pixel-replay`), frames as raw bytes.
+#[derive(Serialize, Deserialize)]
+#[serde(try_from = "PixelReplayData")]
 pub struct PixelReplay {
     pub per: Prioritizer,
+    #[serde(with = "serde_bytes")]
     s: Vec<u8>,
+    #[serde(with = "serde_bytes")]
     s_next: Vec<u8>,
     a: Vec<[f32; 2]>,
     r: Vec<f32>,
     terminal: Vec<bool>,
+}
+
+/// What a serialised [`PixelReplay`] holds: its fields, in the same order.
+#[derive(Deserialize)]
+pub struct PixelReplayData {
+    per: Prioritizer,
+    #[serde(with = "serde_bytes")]
+    s: Vec<u8>,
+    #[serde(with = "serde_bytes")]
+    s_next: Vec<u8>,
+    a: Vec<[f32; 2]>,
+    r: Vec<f32>,
+    terminal: Vec<bool>,
+}
+
+impl TryFrom<PixelReplayData> for PixelReplay {
+    type Error = String;
+
+    fn try_from(d: PixelReplayData) -> Result<Self, String> {
+        let n = d.per.len();
+        if d.s.len() != n * FRAME_LEN
+            || d.s_next.len() != n * FRAME_LEN
+            || d.a.len() != n
+            || d.r.len() != n
+            || d.terminal.len() != n
+        {
+            return Err(format!("pixel replay: the arrays do not hold {n} transitions"));
+        }
+        Ok(Self {
+            per: d.per,
+            s: d.s,
+            s_next: d.s_next,
+            a: d.a,
+            r: d.r,
+            terminal: d.terminal,
+        })
+    }
+}
+
+impl crate::checkpoint::Checkpoint for PixelReplay {
+    const KIND: &'static str = "pixel-replay";
 }
 
 impl PixelReplay {
@@ -276,7 +426,7 @@ impl PixelReplay {
 }
 
 /// One latent transition (φ, a, r, φ′, terminal), real or imagined.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LatentTransition {
     pub phi: [f32; 16],
     pub a: [f32; 2],
@@ -288,9 +438,42 @@ pub struct LatentTransition {
 }
 
 /// B_latent: latent transitions, real and imagined.
+///
+/// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `latent-replay`).
+#[derive(Serialize, Deserialize)]
+#[serde(try_from = "LatentReplayData")]
 pub struct LatentReplay {
     pub per: Prioritizer,
     items: Vec<LatentTransition>,
+}
+
+/// What a serialised [`LatentReplay`] holds: its fields, in the same order.
+#[derive(Deserialize)]
+pub struct LatentReplayData {
+    per: Prioritizer,
+    items: Vec<LatentTransition>,
+}
+
+impl TryFrom<LatentReplayData> for LatentReplay {
+    type Error = String;
+
+    fn try_from(d: LatentReplayData) -> Result<Self, String> {
+        if d.items.len() != d.per.len() {
+            return Err(format!(
+                "latent replay: {} transitions for a fill of {}",
+                d.items.len(),
+                d.per.len()
+            ));
+        }
+        Ok(Self {
+            per: d.per,
+            items: d.items,
+        })
+    }
+}
+
+impl crate::checkpoint::Checkpoint for LatentReplay {
+    const KIND: &'static str = "latent-replay";
 }
 
 impl LatentReplay {
@@ -331,7 +514,7 @@ impl LatentReplay {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
     use rand_pcg::Pcg64;
 
     #[test]
@@ -427,6 +610,131 @@ mod tests {
         assert_eq!(b.len(), 3);
         let rs: Vec<f32> = (0..3).map(|i| b.get(i).r).collect();
         assert_eq!(rs, vec![3.0, 4.0, 2.0]);
+    }
+
+    fn bits(w: &[f32]) -> Vec<u32> {
+        w.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Sampling with equal RNGs from the original and from the loaded copy, then the same
+    /// pushes and priority updates on both: the same indices and weights, bit for bit.
+    fn assert_same_sampling(a: &mut Prioritizer, b: &mut Prioritizer, seed: u64) {
+        let (mut ra, mut rb) = (Pcg64::seed_from_u64(seed), Pcg64::seed_from_u64(seed));
+        let (mut sa, mut sb) = (Sample::default(), Sample::default());
+        for round in 0..20 {
+            a.sample(64, 0.5, &mut ra, &mut sa);
+            b.sample(64, 0.5, &mut rb, &mut sb);
+            assert_eq!(sa.index, sb.index, "round {round}");
+            assert_eq!(bits(&sa.weight), bits(&sb.weight), "round {round}");
+            for (k, &i) in sa.index.iter().enumerate().take(16) {
+                let td = (k as f32 - 7.0) * 0.37 * round as f32;
+                a.update(i, td);
+                b.update(i, td);
+            }
+            assert_eq!(a.push(), b.push());
+        }
+        assert_eq!(a.tree.sum, b.tree.sum);
+        assert_eq!(a.tree.min, b.tree.min);
+        assert_eq!((a.len, a.next, a.max_p), (b.len, b.next, b.max_p));
+    }
+
+    fn frame(rng: &mut Pcg64) -> Vec<u8> {
+        (0..FRAME_LEN).map(|_| rng.random::<u8>()).collect()
+    }
+
+    #[test]
+    fn a_loaded_pixel_replay_samples_identically_and_is_compact() {
+        use crate::checkpoint::Checkpoint;
+        let mut rng = Pcg64::seed_from_u64(3);
+        let mut b = PixelReplay::new(50, PerConfig::default());
+        let mut s = Sample::default();
+        for k in 0..73 {
+            let (f, g) = (frame(&mut rng), frame(&mut rng));
+            b.push(&f, [k as f32, -1.0], 0.5 * k as f32, &g, k % 5 == 0);
+            if k % 3 == 0 {
+                b.per.sample(8, 0.4, &mut rng, &mut s);
+                for &i in &s.index {
+                    b.per.update(i, rng.random_range(0.0..3.0));
+                }
+            }
+        }
+        let bytes = b.to_bytes().unwrap();
+        // Frames as raw bytes: 2 frames per transition, plus < 64 bytes of everything else each,
+        // plus the tree's 2 × 64 leaves.
+        assert!(bytes.len() < 50 * (2 * FRAME_LEN + 64) + 2 * 64 * 8 + 1024, "{}", bytes.len());
+        assert!(bytes.len() > 50 * 2 * FRAME_LEN);
+        let dir = std::env::temp_dir().join(format!("lagrasp-px-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        b.save(dir.join("pixel.ckpt")).unwrap();
+        let mut c = PixelReplay::load(dir.join("pixel.ckpt")).unwrap();
+        assert_eq!(c.to_bytes().unwrap(), bytes);
+        assert_eq!(c.per.tree.sum, b.per.tree.sum, "inner sums rebuilt to the bit");
+        assert_eq!(c.per.tree.min, b.per.tree.min);
+        for i in 0..b.len() {
+            assert_eq!(
+                (b.frame(i), b.next_frame(i), b.terminal(i)),
+                (c.frame(i), c.next_frame(i), c.terminal(i))
+            );
+            assert_eq!(bits(&b.action(i)), bits(&c.action(i)));
+            assert_eq!(b.reward(i).to_bits(), c.reward(i).to_bits());
+        }
+        assert_same_sampling(&mut b.per, &mut c.per, 11);
+        let f = frame(&mut rng);
+        b.push(&f, [0.0; 2], 1.0, &f, true);
+        c.push(&f, [0.0; 2], 1.0, &f, true);
+        assert_eq!(b.to_bytes().unwrap(), c.to_bytes().unwrap());
+    }
+
+    #[test]
+    fn a_loaded_latent_replay_samples_identically() {
+        use crate::checkpoint::Checkpoint;
+        let mut rng = Pcg64::seed_from_u64(5);
+        // Not yet full (the ring has not wrapped), then full and wrapped.
+        for pushes in [37usize, 300] {
+            let mut b = LatentReplay::new(100, PerConfig::default());
+            let mut s = Sample::default();
+            for k in 0..pushes {
+                b.push(LatentTransition {
+                    phi: std::array::from_fn(|_| rng.random()),
+                    a: [rng.random(), -0.5],
+                    r: k as f32,
+                    phi_next: std::array::from_fn(|_| rng.random()),
+                    terminal: k % 7 == 0,
+                    imagined: k % 2 == 0,
+                });
+                b.per.sample(4, 0.4, &mut rng, &mut s);
+                for &i in &s.index {
+                    b.per.update(i, rng.random_range(0.0..2.0));
+                }
+            }
+            let mut c = LatentReplay::from_bytes(&b.to_bytes().unwrap()).unwrap();
+            assert_eq!(c.len(), b.len());
+            for i in 0..b.len() {
+                assert_eq!(b.get(i), c.get(i));
+            }
+            assert_same_sampling(&mut b.per, &mut c.per, 13);
+        }
+    }
+
+    #[test]
+    fn an_inconsistent_replay_file_is_rejected() {
+        use crate::checkpoint::{to_bytes, Checkpoint};
+        let mut b = LatentReplay::new(8, PerConfig::default());
+        for _ in 0..3 {
+            b.push(LatentTransition::default());
+        }
+        // Three transitions stored, a prioritizer that says four.
+        let mut per = b.per.clone();
+        per.push();
+        let bytes = to_bytes("latent-replay", &(&per, &b.items)).unwrap();
+        let e = format!("{:#}", LatentReplay::from_bytes(&bytes).unwrap_err());
+        assert!(e.contains("3 transitions for a fill of 4"), "{e}");
+        // A negative leaf.
+        let mut bad = b.per.clone();
+        bad.tree.sum[bad.tree.size] = -1.0;
+        let bytes = to_bytes("latent-replay", &(&bad, &b.items)).unwrap();
+        let e = format!("{:#}", LatentReplay::from_bytes(&bytes).unwrap_err());
+        assert!(e.contains("sum tree"), "{e}");
     }
 
     #[test]

@@ -5,10 +5,12 @@
 
 use std::collections::VecDeque;
 
+use serde::{Deserialize, Serialize};
+
 use super::{ImaginationScale, IntrinsicScale};
 
 /// One node's error statistics.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ErrorStats {
     /// The last σ prediction errors e_prd, oldest first (Eq. 6).
     errors: VecDeque<f32>,
@@ -33,6 +35,17 @@ impl ErrorStats {
             count: 0,
             life_max: 0.0,
         }
+    }
+
+    /// Whether the windows are within their lengths and the settings as given (a check for
+    /// deserialised statistics).
+    pub fn is_consistent(&self, sigma: usize, w: usize) -> bool {
+        self.sigma == sigma.max(1)
+            && self.w == w.max(1)
+            && self.errors.len() <= self.sigma
+            && self.means.len() <= self.w + 1
+            && self.means.len() as u64 <= self.count
+            && self.errors.len() as u64 <= self.count
     }
 
     /// Forgets everything (the node was removed or re-initialised).

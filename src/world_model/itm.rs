@@ -24,9 +24,14 @@
 //! distances per vector lane set with no horizontal sums. A free slot holds +∞ in both, so the
 //! search runs over every slot without a branch on liveness. Every squared distance is summed
 //! over the 16 dimensions in order, so [`dist2`] and the search agree to the bit.
+//!
+//! Checkpoints (`crate::checkpoint`): the map serialises its threshold, weights, liveness, edges
+//! and free list (in reuse order); the search mirror and the live count are rebuilt, and the
+//! invariants checked, when it is deserialised.
 
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use super::{Latent, LATENT_DIM};
 
@@ -47,20 +52,93 @@ pub struct ItmStep {
 }
 
 /// The map: node weights w_i, edges N(i), and the free slots.
-#[derive(Clone, Debug)]
+///
+/// Serialised as [`ItmData`] (the search mirror and the live count are derived and rebuilt).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(try_from = "ItmData")]
 pub struct Itm {
     /// e_max as a bound on the squared distance.
     e_max_sq: f32,
     /// w of every slot, `[slots, 16]`; +∞ in free slots.
     weights: Vec<f32>,
     /// The same weights as `[slots/8][16][8]` (dimension-major blocks of 8 slots), +∞ padded.
+    #[serde(skip_serializing)]
     blocks: Vec<f32>,
     alive: Vec<bool>,
     /// N(i) of every slot (empty in free slots).
     edges: Vec<Vec<NodeId>>,
     /// Free slots; the last one is reused first.
     free: Vec<NodeId>,
+    #[serde(skip_serializing)]
     live: usize,
+}
+
+/// What a serialised [`Itm`] holds: its fields less the derived ones, in the same order.
+#[derive(Deserialize)]
+pub struct ItmData {
+    e_max_sq: f32,
+    weights: Vec<f32>,
+    alive: Vec<bool>,
+    edges: Vec<Vec<NodeId>>,
+    free: Vec<NodeId>,
+}
+
+impl TryFrom<ItmData> for Itm {
+    type Error = String;
+
+    /// Checks the map's invariants and rebuilds the search mirror and the live count.
+    fn try_from(d: ItmData) -> Result<Self, String> {
+        let slots = d.alive.len();
+        if d.weights.len() != slots * LATENT_DIM || d.edges.len() != slots {
+            return Err(format!(
+                "ITM: {slots} slots but {} weights and {} edge lists",
+                d.weights.len(),
+                d.edges.len()
+            ));
+        }
+        if !(d.e_max_sq > 0.0 && d.e_max_sq.is_finite()) {
+            return Err(format!("ITM: e_max² = {} is not positive", d.e_max_sq));
+        }
+        let mut in_free = vec![false; slots];
+        for &f in &d.free {
+            let i = f as usize;
+            if i >= slots || d.alive[i] || in_free[i] {
+                return Err(format!("ITM: free slot {f} is live, repeated or out of range"));
+            }
+            in_free[i] = true;
+        }
+        for i in 0..slots {
+            let w = &d.weights[i * LATENT_DIM..(i + 1) * LATENT_DIM];
+            let ok = if d.alive[i] {
+                w.iter().all(|x| x.is_finite())
+            } else {
+                in_free[i] && w.iter().all(|&x| x == f32::INFINITY) && d.edges[i].is_empty()
+            };
+            if !ok {
+                return Err(format!("ITM: slot {i} has inconsistent weights, edges or liveness"));
+            }
+            for &j in &d.edges[i] {
+                let sym = d.edges.get(j as usize).is_some_and(|e| e.contains(&(i as NodeId)));
+                if j as usize == i || !d.alive[i] || !sym {
+                    return Err(format!("ITM: edge {i}-{j} is not a symmetric edge of live nodes"));
+                }
+            }
+        }
+        let mut m = Self {
+            e_max_sq: d.e_max_sq,
+            weights: d.weights,
+            blocks: vec![f32::INFINITY; slots.div_ceil(LANES) * BLOCK],
+            live: d.alive.iter().filter(|&&a| a).count(),
+            alive: d.alive,
+            edges: d.edges,
+            free: d.free,
+        };
+        for i in 0..slots {
+            let w: Latent = *m.w(i as NodeId);
+            m.set_weight(i as NodeId, &w);
+        }
+        Ok(m)
+    }
 }
 
 impl Itm {
@@ -85,6 +163,11 @@ impl Itm {
             m.add_node(w);
         }
         m
+    }
+
+    /// e_max as a bound on the squared distance.
+    pub fn e_max_sq(&self) -> f32 {
+        self.e_max_sq
     }
 
     /// Live nodes.
@@ -567,6 +650,37 @@ mod tests {
         m.remove_node(3);
         assert_eq!(m.nearest(&nodes[3]), Some((11, 0.0)));
         assert_eq!(m.nearest2(&p(91.0, 50.0)), Some((9, 10)));
+    }
+
+    /// A serialised map comes back with its search mirror rebuilt to the bit and adapts like
+    /// the original; a map whose invariants fail is rejected.
+    #[test]
+    fn round_trip_rebuilds_the_search_mirror_and_adapts_identically() {
+        use crate::checkpoint::{from_bytes, to_bytes};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let mut m = Itm::with_nodes(6.0, &[p(0.0, 0.0), p(2.0, 0.0), p(1.0, 0.1), p(0.0, 9.0)]);
+        m.connect(0, 1);
+        m.connect(0, 3);
+        assert_eq!(m.update(&p(0.3, 0.1)).unwrap().removed, vec![1]);
+        for _ in 0..300 {
+            m.update(&p(rng.random_range(0.0..20.0), rng.random_range(0.0..20.0)))
+                .unwrap();
+        }
+        let mut b: Itm = from_bytes("itm", &to_bytes("itm", &m).unwrap()).unwrap();
+        assert_eq!(b.blocks, m.blocks);
+        assert_eq!((b.live, &b.free, &b.alive), (m.live, &m.free, &m.alive));
+        assert_eq!((&b.edges, &b.weights), (&m.edges, &m.weights));
+        for _ in 0..300 {
+            let q = p(rng.random_range(0.0..20.0), rng.random_range(0.0..20.0));
+            assert_eq!(m.update(&q).unwrap(), b.update(&q).unwrap());
+        }
+        assert_eq!(b.blocks, m.blocks);
+
+        let mut bad = m.clone();
+        let j = bad.edges[0][0];
+        bad.edges[j as usize].retain(|&x| x != 0);
+        let e = from_bytes::<Itm>("itm", &to_bytes("itm", &bad).unwrap()).unwrap_err();
+        assert!(format!("{e:#}").contains("symmetric"), "{e:#}");
     }
 
     #[test]

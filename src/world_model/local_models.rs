@@ -23,10 +23,15 @@
 //! the GPU may use its builtin tanh. An evaluation's output row is `[φ̂ (16), r̂]` ([`OUT`] floats).
 //!
 //! Adam's first and second moments use the same `[slots, STRIDE]` layout.
+//!
+//! Checkpoints (`crate::checkpoint`): everything is serialised (parameters, Adam moments and
+//! step counts, ring buffers and heads, error statistics, RNGs, the dirty list) except the dirty
+//! flags, rebuilt from the list; the invariants are checked when it is deserialised.
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use super::intrinsic::ErrorStats;
 use super::itm::NodeId;
@@ -83,7 +88,9 @@ impl Query {
 
 /// A stored transition (φ, a, r, φ') of a node, r being R_n's target.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable, Serialize, Deserialize,
+)]
 pub struct Transition {
     pub phi: Latent,
     pub action: Action,
@@ -92,7 +99,7 @@ pub struct Transition {
 }
 
 /// What a slot keeps besides its parameters and Adam moments.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 struct NodeState {
     alive: bool,
     /// Recent transitions, a ring of at most `buffer_size`.
@@ -107,6 +114,10 @@ struct NodeState {
 }
 
 /// The ensemble of local models, one per slot.
+///
+/// Serialised as [`LocalModelsData`] (the dirty flags are rebuilt from the dirty list).
+#[derive(Serialize, Deserialize)]
+#[serde(try_from = "LocalModelsData")]
 pub struct LocalModels {
     /// `[slots, STRIDE]`, see the module doc.
     params: Vec<f32>,
@@ -123,10 +134,75 @@ pub struct LocalModels {
     /// Slots whose parameters changed (initialised, freed or trained) since the last
     /// [`LocalModels::take_dirty`], ascending once taken; `is_dirty` marks membership.
     dirty: Vec<NodeId>,
+    #[serde(skip_serializing)]
     is_dirty: Vec<bool>,
 }
 
-#[derive(Clone, Copy, Debug)]
+/// What a serialised [`LocalModels`] holds: its fields less the dirty flags, in the same order.
+#[derive(Deserialize)]
+pub struct LocalModelsData {
+    params: Vec<f32>,
+    adam_m: Vec<f32>,
+    adam_v: Vec<f32>,
+    nodes: Vec<NodeState>,
+    adam: Adam,
+    buffer_size: usize,
+    minibatch: usize,
+    sigma: usize,
+    w: usize,
+    dirty: Vec<NodeId>,
+}
+
+impl TryFrom<LocalModelsData> for LocalModels {
+    type Error = String;
+
+    /// Checks the array lengths and every slot's ring and statistics; rebuilds the dirty flags.
+    fn try_from(d: LocalModelsData) -> Result<Self, String> {
+        let slots = d.nodes.len();
+        for (name, v) in [("params", &d.params), ("adam_m", &d.adam_m), ("adam_v", &d.adam_v)] {
+            if v.len() != slots * STRIDE {
+                return Err(format!(
+                    "local models: {name} has {} floats, {slots} slots need {}",
+                    v.len(),
+                    slots * STRIDE
+                ));
+            }
+        }
+        if d.buffer_size == 0 || d.minibatch == 0 {
+            return Err("local models: buffer_size and minibatch must be positive".into());
+        }
+        for (i, n) in d.nodes.iter().enumerate() {
+            let ring_ok = n.buffer.len() <= d.buffer_size
+                && (n.head == 0 || (n.buffer.len() == d.buffer_size && n.head < d.buffer_size));
+            if !ring_ok || !n.stats.is_consistent(d.sigma, d.w) || (!n.alive && !n.buffer.is_empty())
+            {
+                return Err(format!("local models: slot {i} has an inconsistent buffer or statistics"));
+            }
+        }
+        let mut is_dirty = vec![false; slots];
+        for &s in &d.dirty {
+            let Some(f) = is_dirty.get_mut(s as usize).filter(|f| !**f) else {
+                return Err(format!("local models: dirty slot {s} repeated or out of range"));
+            };
+            *f = true;
+        }
+        Ok(Self {
+            params: d.params,
+            adam_m: d.adam_m,
+            adam_v: d.adam_v,
+            nodes: d.nodes,
+            adam: d.adam,
+            buffer_size: d.buffer_size,
+            minibatch: d.minibatch,
+            sigma: d.sigma,
+            w: d.w,
+            dirty: d.dirty,
+            is_dirty,
+        })
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 struct Adam {
     lr: f32,
     beta1: f32,
@@ -162,6 +238,15 @@ impl LocalModels {
         self.nodes.len()
     }
 
+    /// Whether these models were built with `cfg`'s Adam settings, sizes and windows (a check
+    /// of a deserialised world model against its config).
+    pub fn matches_config(&self, cfg: &WorldModelConfig) -> bool {
+        let fresh = Self::new(cfg);
+        self.adam == fresh.adam
+            && (self.buffer_size, self.minibatch, self.sigma, self.w)
+                == (fresh.buffer_size, fresh.minibatch, fresh.sigma, fresh.w)
+    }
+
     pub fn is_alive(&self, slot: NodeId) -> bool {
         self.nodes.get(slot as usize).is_some_and(|n| n.alive)
     }
@@ -169,6 +254,11 @@ impl LocalModels {
     /// Every slot's parameters, `[slots, STRIDE]` (the layout of the module doc).
     pub fn params(&self) -> &[f32] {
         &self.params
+    }
+
+    /// Adam's first and second moments of every slot, `[slots, STRIDE]` each.
+    pub fn adam_moments(&self) -> (&[f32], &[f32]) {
+        (&self.adam_m, &self.adam_v)
     }
 
     /// One slot's parameters.

@@ -276,6 +276,14 @@ pub struct StepReport {
 }
 
 /// The ITM and its local models, updated once per environment step for all environments.
+///
+/// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `world-model`): `save` / `load` /
+/// `to_bytes` / `from_bytes` keep the whole state (config, map, models with their Adam state,
+/// buffers, statistics and RNGs, the seed and init counter), so a loaded model continues
+/// bit-identically. Deserialising checks that the map and the models agree with each other and
+/// with the config.
+#[derive(Serialize, Deserialize)]
+#[serde(try_from = "WorldModelData")]
 pub struct WorldModel {
     cfg: WorldModelConfig,
     itm: Itm,
@@ -283,6 +291,47 @@ pub struct WorldModel {
     seed: u64,
     /// Models initialised so far: the index of each new model's RNG stream.
     inits: u64,
+}
+
+/// What a serialised [`WorldModel`] holds: its fields, in the same order.
+#[derive(Deserialize)]
+pub struct WorldModelData {
+    cfg: WorldModelConfig,
+    itm: Itm,
+    models: LocalModels,
+    seed: u64,
+    inits: u64,
+}
+
+impl TryFrom<WorldModelData> for WorldModel {
+    type Error = String;
+
+    fn try_from(d: WorldModelData) -> Result<Self, String> {
+        d.cfg.validate().map_err(|e| format!("world model config: {e}"))?;
+        if d.itm.e_max_sq() != d.cfg.e_max_sq() || !d.models.matches_config(&d.cfg) {
+            return Err("world model: the map or the local models disagree with the config".into());
+        }
+        let slots = d.itm.slots();
+        if d.models.slots() != slots
+            || (0..slots as NodeId).any(|i| d.itm.is_alive(i) != d.models.is_alive(i))
+        {
+            return Err(format!(
+                "world model: the ITM's {slots} slots and the {} local models disagree",
+                d.models.slots()
+            ));
+        }
+        Ok(Self {
+            cfg: d.cfg,
+            itm: d.itm,
+            models: d.models,
+            seed: d.seed,
+            inits: d.inits,
+        })
+    }
+}
+
+impl crate::checkpoint::Checkpoint for WorldModel {
+    const KIND: &'static str = "world-model";
 }
 
 impl WorldModel {
@@ -606,6 +655,151 @@ mod tests {
         assert_eq!((r.nodes[0], r.created), (1, 1));
         assert!(wm.models().is_alive(1));
         assert_eq!(wm.models().buffer(1).len(), 1);
+    }
+
+    /// The state of every step report, bit for bit.
+    fn report_bits(r: &StepReport) -> Vec<u64> {
+        let f = |v: &[f32]| v.iter().map(|x| x.to_bits() as u64).collect::<Vec<_>>();
+        let mut out: Vec<u64> = r.nodes.iter().map(|&n| n as u64).collect();
+        for v in [&r.r_int, &r.e_prd, &r.mean_e_prd, &r.lp, &r.e_per] {
+            out.push(u64::MAX);
+            out.extend(f(v));
+        }
+        out.push(r.created as u64);
+        out.extend(r.removed.iter().map(|&n| n as u64));
+        out
+    }
+
+    /// Random-walk inputs for `envs` environments in a 2-D box (nodes are created as it goes).
+    fn walk_inputs(rng: &mut Pcg64, pos: &mut [Latent]) -> (Vec<Latent>, Vec<Action>, Vec<f32>) {
+        use rand::Rng;
+        let phi = pos.to_vec();
+        let action: Vec<Action> = pos
+            .iter()
+            .map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)])
+            .collect();
+        for (p, a) in pos.iter_mut().zip(&action) {
+            p[0] = (p[0] + 0.8 * a[0]).clamp(0.0, 8.0);
+            p[1] = (p[1] + 0.8 * a[1]).clamp(0.0, 8.0);
+            p[2] = 0.5 * p[0] - 0.25 * p[1];
+        }
+        let r = pos.iter().map(|p| p[0] - p[1]).collect();
+        (phi, action, r)
+    }
+
+    fn walk_step(wm: &mut WorldModel, rng: &mut Pcg64, pos: &mut [Latent]) -> StepReport {
+        let (phi, action, r_ext) = walk_inputs(rng, pos);
+        let n = phi.len();
+        wm.observe(&StepInputs {
+            phi: &phi,
+            action: &action,
+            r_ext: &r_ext,
+            next_phi: pos,
+            terminal: &vec![false; n],
+        })
+        .unwrap()
+    }
+
+    /// Saves `wm` (to a file and to bytes), loads both, then runs `steps` more random-walk steps
+    /// on all three with the same inputs: bit-identical reports, dirty slots, parameters, Adam
+    /// state, buffers, statistics and edges, and the whole serialised state equal at the end.
+    fn continue_and_compare(wm: &mut WorldModel, rng: &mut Pcg64, pos: &mut [Latent], steps: usize) {
+        use crate::checkpoint::Checkpoint;
+        let dir = std::env::temp_dir().join(format!("lagrasp-wm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("wm.ckpt");
+        wm.save(&path).unwrap();
+        let mut back = WorldModel::load(&path).unwrap();
+        let mut back2 = WorldModel::from_bytes(&wm.to_bytes().unwrap()).unwrap();
+        assert_eq!(back.to_bytes().unwrap(), wm.to_bytes().unwrap());
+        let (mut rng_b, mut pos_b) = (rng.clone(), pos.to_vec());
+        let (mut rng_c, mut pos_c) = (rng.clone(), pos.to_vec());
+        for k in 0..steps {
+            let a = walk_step(wm, rng, pos);
+            let b = walk_step(&mut back, &mut rng_b, &mut pos_b);
+            let c = walk_step(&mut back2, &mut rng_c, &mut pos_c);
+            assert_eq!(report_bits(&a), report_bits(&b), "step {k}");
+            assert_eq!(report_bits(&a), report_bits(&c), "step {k}");
+            if k % 7 == 0 {
+                assert_eq!(wm.take_dirty(), back.take_dirty());
+            }
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let (m, v) = wm.models().adam_moments();
+        let (mb, vb) = back.models().adam_moments();
+        assert_eq!(bits(wm.models().params()), bits(back.models().params()));
+        assert_eq!((bits(m), bits(v)), (bits(mb), bits(vb)));
+        assert_eq!(bits(wm.itm().weights_flat()), bits(back.itm().weights_flat()));
+        for s in 0..wm.itm().slots() as NodeId {
+            assert_eq!(wm.models().stats(s), back.models().stats(s));
+            assert_eq!(wm.models().buffer(s), back.models().buffer(s));
+            assert_eq!(wm.itm().neighbours(s), back.itm().neighbours(s));
+        }
+        // The whole state, RNGs, counters and free list included.
+        assert_eq!(wm.to_bytes().unwrap(), back.to_bytes().unwrap());
+        assert_eq!(wm.to_bytes().unwrap(), back2.to_bytes().unwrap());
+    }
+
+    /// Checkpoints right after a node removal (a free slot, reused after the load) and later in
+    /// a random walk, under both reward targets and both model inits.
+    #[test]
+    fn a_loaded_world_model_continues_bit_identically() {
+        for (target, init) in [
+            (RewardTarget::Ext, ModelInit::Fresh),
+            (RewardTarget::Total, ModelInit::CopyNeighbour),
+        ] {
+            let cfg = WorldModelConfig {
+                e_max: 2.0,
+                reward_target: target,
+                new_model_init: init,
+                ..Default::default()
+            };
+            let mut wm = WorldModel::new(cfg, 3).unwrap();
+            for q in [p(0.0, 0.0), p(4.0, 0.0), p(0.0, 3.0), p(1.5, 1.8)] {
+                step(&mut wm, &[q]);
+            }
+            let r = step(&mut wm, &[p(3.0, -1.5), p(0.6, 0.6)]);
+            assert_eq!(r.removed, vec![1]);
+            assert!(wm.itm().slots() > wm.itm().len(), "a free slot is saved");
+            let mut rng = Pcg64::seed_from_u64(5);
+            let mut pos = vec![p(1.0, 1.0), p(5.0, 5.0), p(7.0, 1.0)];
+            let nodes = wm.nodes();
+            continue_and_compare(&mut wm, &mut rng, &mut pos, 30);
+            assert!(wm.nodes() > nodes, "the continued run creates nodes");
+            assert!(!wm.itm().is_alive(1) || wm.models().stats(1).count() > 0);
+            continue_and_compare(&mut wm, &mut rng, &mut pos, 40);
+        }
+    }
+
+    /// A file whose parts are each valid but disagree (one model's map, another's models) is
+    /// rejected when it is decoded.
+    #[test]
+    fn an_inconsistent_world_model_file_is_rejected() {
+        use crate::checkpoint::{self, Checkpoint};
+        let cfg = WorldModelConfig {
+            e_max: 2.0,
+            ..Default::default()
+        };
+        let mut a = WorldModel::new(cfg.clone(), 1).unwrap();
+        let b = WorldModel::new(cfg.clone(), 1).unwrap();
+        step(&mut a, &[p(0.0, 0.0)]);
+        step(&mut a, &[p(4.0, 0.0)]);
+        let bytes =
+            checkpoint::to_bytes("world-model", &(&cfg, a.itm(), b.models(), 1u64, 0u64)).unwrap();
+        let e = format!("{:#}", WorldModel::from_bytes(&bytes).unwrap_err());
+        assert!(e.contains("disagree"), "{e}");
+        let other = WorldModelConfig {
+            e_max: 3.0,
+            ..cfg.clone()
+        };
+        let bytes =
+            checkpoint::to_bytes("world-model", &(&other, a.itm(), a.models(), 1u64, 0u64)).unwrap();
+        let e = format!("{:#}", WorldModel::from_bytes(&bytes).unwrap_err());
+        assert!(e.contains("disagree with the config"), "{e}");
+        // The same tuple with matching parts is a valid world model.
+        let bytes =
+            checkpoint::to_bytes("world-model", &(&cfg, a.itm(), a.models(), 1u64, 2u64)).unwrap();
+        assert_eq!(WorldModel::from_bytes(&bytes).unwrap().to_bytes().unwrap(), a.to_bytes().unwrap());
     }
 
     #[test]
