@@ -4,6 +4,7 @@
 
 pub mod agent;
 pub mod bench;
+pub mod checkpoint;
 pub mod config;
 pub mod eval;
 pub mod gpu;
