@@ -291,7 +291,7 @@ mod tests {
     use super::*;
     use serde::{Deserialize, Serializer};
 
-    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    #[derive(Debug, Serialize, Deserialize)]
     struct Thing {
         xs: Vec<f32>,
         #[serde(with = "serde_bytes")]
@@ -328,12 +328,12 @@ mod tests {
         let back = Thing::from_bytes(&bytes).unwrap();
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&back.xs), bits(&t.xs));
-        assert_eq!((back.raw, back.n), (t.raw, t.n));
+        assert_eq!((&back.raw, back.n), (&t.raw, t.n));
 
         let d = dir("rt");
         let p = d.join("thing.ckpt");
         t.save(&p).unwrap();
-        assert_eq!(fs::read(&p).unwrap(), bytes);
+        assert!(fs::read(&p).unwrap() == bytes);
         assert!(!temp_path(&p).exists());
         assert_eq!(bits(&Thing::load(&p).unwrap().xs), bits(&t.xs));
     }
@@ -415,9 +415,9 @@ mod tests {
             e.contains("simulated") && e.contains(&p.display().to_string()),
             "{e}"
         );
-        assert_eq!(fs::read(&p).unwrap(), before);
+        assert!(fs::read(&p).unwrap() == before, "the old file is intact");
         assert!(!temp_path(&p).exists(), "the temp file is removed");
-        assert_eq!(Thing::load(&p).unwrap(), thing());
+        assert!(Thing::load(&p).unwrap().to_bytes().unwrap() == before);
         // A write into a missing directory fails and names the file.
         let q = d.join("missing").join("x.ckpt");
         let e = format!("{:#}", write_atomic(&q, b"abc").unwrap_err());

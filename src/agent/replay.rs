@@ -667,7 +667,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         b.save(dir.join("pixel.ckpt")).unwrap();
         let mut c = PixelReplay::load(dir.join("pixel.ckpt")).unwrap();
-        assert_eq!(c.to_bytes().unwrap(), bytes);
+        assert!(c.to_bytes().unwrap() == bytes, "the loaded buffer re-encodes identically");
         assert_eq!(c.per.tree.sum, b.per.tree.sum, "inner sums rebuilt to the bit");
         assert_eq!(c.per.tree.min, b.per.tree.min);
         for i in 0..b.len() {
@@ -682,7 +682,7 @@ mod tests {
         let f = frame(&mut rng);
         b.push(&f, [0.0; 2], 1.0, &f, true);
         c.push(&f, [0.0; 2], 1.0, &f, true);
-        assert_eq!(b.to_bytes().unwrap(), c.to_bytes().unwrap());
+        assert!(b.to_bytes().unwrap() == c.to_bytes().unwrap());
     }
 
     #[test]
@@ -727,13 +727,13 @@ mod tests {
         let mut per = b.per.clone();
         per.push();
         let bytes = to_bytes("latent-replay", &(&per, &b.items)).unwrap();
-        let e = format!("{:#}", LatentReplay::from_bytes(&bytes).unwrap_err());
+        let e = format!("{:#}", LatentReplay::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("3 transitions for a fill of 4"), "{e}");
         // A negative leaf.
         let mut bad = b.per.clone();
         bad.tree.sum[bad.tree.size] = -1.0;
         let bytes = to_bytes("latent-replay", &(&bad, &b.items)).unwrap();
-        let e = format!("{:#}", LatentReplay::from_bytes(&bytes).unwrap_err());
+        let e = format!("{:#}", LatentReplay::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("sum tree"), "{e}");
     }
 

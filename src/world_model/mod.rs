@@ -711,7 +711,7 @@ mod tests {
         wm.save(&path).unwrap();
         let mut back = WorldModel::load(&path).unwrap();
         let mut back2 = WorldModel::from_bytes(&wm.to_bytes().unwrap()).unwrap();
-        assert_eq!(back.to_bytes().unwrap(), wm.to_bytes().unwrap());
+        assert!(back.to_bytes().unwrap() == wm.to_bytes().unwrap());
         let (mut rng_b, mut pos_b) = (rng.clone(), pos.to_vec());
         let (mut rng_c, mut pos_c) = (rng.clone(), pos.to_vec());
         for k in 0..steps {
@@ -721,7 +721,9 @@ mod tests {
             assert_eq!(report_bits(&a), report_bits(&b), "step {k}");
             assert_eq!(report_bits(&a), report_bits(&c), "step {k}");
             if k % 7 == 0 {
-                assert_eq!(wm.take_dirty(), back.take_dirty());
+                let d = wm.take_dirty();
+                assert_eq!(d, back.take_dirty());
+                assert_eq!(d, back2.take_dirty());
             }
         }
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -735,9 +737,10 @@ mod tests {
             assert_eq!(wm.models().buffer(s), back.models().buffer(s));
             assert_eq!(wm.itm().neighbours(s), back.itm().neighbours(s));
         }
-        // The whole state, RNGs, counters and free list included.
-        assert_eq!(wm.to_bytes().unwrap(), back.to_bytes().unwrap());
-        assert_eq!(wm.to_bytes().unwrap(), back2.to_bytes().unwrap());
+        // The whole state, RNGs, counters, dirty list and free list included.
+        let all = wm.to_bytes().unwrap();
+        assert!(all == back.to_bytes().unwrap(), "the loaded state differs");
+        assert!(all == back2.to_bytes().unwrap(), "the state from bytes differs");
     }
 
     /// Checkpoints right after a node removal (a free slot, reused after the load) and later in
@@ -786,7 +789,7 @@ mod tests {
         step(&mut a, &[p(4.0, 0.0)]);
         let bytes =
             checkpoint::to_bytes("world-model", &(&cfg, a.itm(), b.models(), 1u64, 0u64)).unwrap();
-        let e = format!("{:#}", WorldModel::from_bytes(&bytes).unwrap_err());
+        let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("disagree"), "{e}");
         let other = WorldModelConfig {
             e_max: 3.0,
@@ -794,12 +797,13 @@ mod tests {
         };
         let bytes =
             checkpoint::to_bytes("world-model", &(&other, a.itm(), a.models(), 1u64, 0u64)).unwrap();
-        let e = format!("{:#}", WorldModel::from_bytes(&bytes).unwrap_err());
+        let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("disagree with the config"), "{e}");
         // The same tuple with matching parts is a valid world model.
         let bytes =
             checkpoint::to_bytes("world-model", &(&cfg, a.itm(), a.models(), 1u64, 2u64)).unwrap();
-        assert_eq!(WorldModel::from_bytes(&bytes).unwrap().to_bytes().unwrap(), a.to_bytes().unwrap());
+        let same = WorldModel::from_bytes(&bytes).unwrap().to_bytes().unwrap();
+        assert!(same == a.to_bytes().unwrap());
     }
 
     #[test]
