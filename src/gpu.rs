@@ -132,7 +132,7 @@ impl AdapterSummary {
             max_storage_buffers_per_shader_stage: l.max_storage_buffers_per_shader_stage,
             max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
             max_compute_workgroups_per_dimension: l.max_compute_workgroups_per_dimension,
-            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size as u64,
+            max_storage_buffer_binding_size: l.max_storage_buffer_binding_size,
             max_buffer_size: l.max_buffer_size,
         }
     }
@@ -311,7 +311,7 @@ fn limit_value(l: &wgpu::Limits, name: &str) -> Option<u64> {
         "max_compute_workgroup_size_y" => l.max_compute_workgroup_size_y as u64,
         "max_compute_workgroups_per_dimension" => l.max_compute_workgroups_per_dimension as u64,
         "max_compute_workgroup_storage_size" => l.max_compute_workgroup_storage_size as u64,
-        "max_storage_buffer_binding_size" => l.max_storage_buffer_binding_size as u64,
+        "max_storage_buffer_binding_size" => l.max_storage_buffer_binding_size,
         "max_buffer_size" => l.max_buffer_size,
         "max_bind_groups" => l.max_bind_groups as u64,
         _ => return None,

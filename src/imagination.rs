@@ -341,7 +341,8 @@ mod tests {
         let starts: Vec<_> = (0..6)
             .map(|e| (0, [0.07 * e as f32 % 0.5; LATENT_DIM]))
             .collect();
-        let actor = |b: &[Latent]| -> Vec<Action> { b.iter().map(|p| [p[0] - 0.25, p[1]]).collect() };
+        let actor =
+            |b: &[Latent]| -> Vec<Action> { b.iter().map(|p| [p[0] - 0.25, p[1]]).collect() };
         let mut im = Imagination::new(ImaginationKind::La, &cfg, 6, 3);
         let mut out = Vec::new();
         im.rollouts(&wm, &starts, actor, &mut out);

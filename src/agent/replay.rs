@@ -342,7 +342,9 @@ impl TryFrom<PixelReplayData> for PixelReplay {
             || d.r.len() != n
             || d.terminal.len() != n
         {
-            return Err(format!("pixel replay: the arrays do not hold {n} transitions"));
+            return Err(format!(
+                "pixel replay: the arrays do not hold {n} transitions"
+            ));
         }
         Ok(Self {
             per: d.per,
@@ -661,14 +663,24 @@ mod tests {
         let bytes = b.to_bytes().unwrap();
         // Frames as raw bytes: 2 frames per transition, plus < 64 bytes of everything else each,
         // plus the tree's 2 × 64 leaves.
-        assert!(bytes.len() < 50 * (2 * FRAME_LEN + 64) + 2 * 64 * 8 + 1024, "{}", bytes.len());
+        assert!(
+            bytes.len() < 50 * (2 * FRAME_LEN + 64) + 2 * 64 * 8 + 1024,
+            "{}",
+            bytes.len()
+        );
         assert!(bytes.len() > 50 * 2 * FRAME_LEN);
         let dir = std::env::temp_dir().join(format!("lagrasp-px-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         b.save(dir.join("pixel.ckpt")).unwrap();
         let mut c = PixelReplay::load(dir.join("pixel.ckpt")).unwrap();
-        assert!(c.to_bytes().unwrap() == bytes, "the loaded buffer re-encodes identically");
-        assert_eq!(c.per.tree.sum, b.per.tree.sum, "inner sums rebuilt to the bit");
+        assert!(
+            c.to_bytes().unwrap() == bytes,
+            "the loaded buffer re-encodes identically"
+        );
+        assert_eq!(
+            c.per.tree.sum, b.per.tree.sum,
+            "inner sums rebuilt to the bit"
+        );
         assert_eq!(c.per.tree.min, b.per.tree.min);
         for i in 0..b.len() {
             assert_eq!(
@@ -735,6 +747,33 @@ mod tests {
         let bytes = to_bytes("latent-replay", &(&bad, &b.items)).unwrap();
         let e = format!("{:#}", LatentReplay::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("sum tree"), "{e}");
+    }
+
+    /// The time and size of a full B_pixel (60K) checkpoint:
+    /// `cargo test --release --lib full_pixel_replay_checkpoint -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "writes ~740 MB; run by hand for the figure"]
+    fn full_pixel_replay_checkpoint() {
+        use crate::checkpoint::Checkpoint;
+        let cap = 60_000;
+        let mut b = PixelReplay::new(cap, PerConfig::default());
+        let mut f = vec![0u8; FRAME_LEN];
+        for k in 0..cap {
+            f[k % FRAME_LEN] = k as u8;
+            b.push(&f, [0.0; 2], 0.0, &f, false);
+        }
+        let path = std::env::temp_dir().join(format!("lagrasp-full-{}.ckpt", std::process::id()));
+        let t = std::time::Instant::now();
+        b.save(&path).unwrap();
+        let save_s = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        let c = PixelReplay::load(&path).unwrap();
+        let load_s = t.elapsed().as_secs_f64();
+        let bytes = std::fs::metadata(&path).unwrap().len();
+        std::fs::remove_file(&path).unwrap();
+        eprintln!("B_pixel 60K: {bytes} bytes, save {save_s:.2} s, load {load_s:.2} s");
+        assert_eq!(c.len(), cap);
+        assert!(bytes < (cap * (2 * FRAME_LEN + 16)) as u64 + (1 << 23));
     }
 
     #[test]

@@ -206,10 +206,7 @@ impl GpuLocalModels {
             self.slots
         );
         let n = queries.len();
-        let (qb, ob) = (
-            (n * std::mem::size_of::<Query>()) as u64,
-            (n * OUT * 4) as u64,
-        );
+        let (qb, ob) = (std::mem::size_of_val(queries) as u64, (n * OUT * 4) as u64);
         let mut grew = self.queries.ensure(&self.ctx, qb)?;
         grew |= self.out.ensure(&self.ctx, ob)?;
         self.readback.ensure(&self.ctx, ob)?;

@@ -103,24 +103,32 @@ impl TryFrom<ItmData> for Itm {
         for &f in &d.free {
             let i = f as usize;
             if i >= slots || d.alive[i] || in_free[i] {
-                return Err(format!("ITM: free slot {f} is live, repeated or out of range"));
+                return Err(format!(
+                    "ITM: free slot {f} is live, repeated or out of range"
+                ));
             }
             in_free[i] = true;
         }
-        for i in 0..slots {
-            let w = &d.weights[i * LATENT_DIM..(i + 1) * LATENT_DIM];
+        for (i, w) in d.weights.chunks_exact(LATENT_DIM).enumerate() {
             let ok = if d.alive[i] {
                 w.iter().all(|x| x.is_finite())
             } else {
                 in_free[i] && w.iter().all(|&x| x == f32::INFINITY) && d.edges[i].is_empty()
             };
             if !ok {
-                return Err(format!("ITM: slot {i} has inconsistent weights, edges or liveness"));
+                return Err(format!(
+                    "ITM: slot {i} has inconsistent weights, edges or liveness"
+                ));
             }
             for &j in &d.edges[i] {
-                let sym = d.edges.get(j as usize).is_some_and(|e| e.contains(&(i as NodeId)));
+                let sym = d
+                    .edges
+                    .get(j as usize)
+                    .is_some_and(|e| e.contains(&(i as NodeId)));
                 if j as usize == i || !d.alive[i] || !sym {
-                    return Err(format!("ITM: edge {i}-{j} is not a symmetric edge of live nodes"));
+                    return Err(format!(
+                        "ITM: edge {i}-{j} is not a symmetric edge of live nodes"
+                    ));
                 }
             }
         }

@@ -159,7 +159,11 @@ impl TryFrom<LocalModelsData> for LocalModels {
     /// Checks the array lengths and every slot's ring and statistics; rebuilds the dirty flags.
     fn try_from(d: LocalModelsData) -> Result<Self, String> {
         let slots = d.nodes.len();
-        for (name, v) in [("params", &d.params), ("adam_m", &d.adam_m), ("adam_v", &d.adam_v)] {
+        for (name, v) in [
+            ("params", &d.params),
+            ("adam_m", &d.adam_m),
+            ("adam_v", &d.adam_v),
+        ] {
             if v.len() != slots * STRIDE {
                 return Err(format!(
                     "local models: {name} has {} floats, {slots} slots need {}",
@@ -174,15 +178,21 @@ impl TryFrom<LocalModelsData> for LocalModels {
         for (i, n) in d.nodes.iter().enumerate() {
             let ring_ok = n.buffer.len() <= d.buffer_size
                 && (n.head == 0 || (n.buffer.len() == d.buffer_size && n.head < d.buffer_size));
-            if !ring_ok || !n.stats.is_consistent(d.sigma, d.w) || (!n.alive && !n.buffer.is_empty())
+            if !ring_ok
+                || !n.stats.is_consistent(d.sigma, d.w)
+                || (!n.alive && !n.buffer.is_empty())
             {
-                return Err(format!("local models: slot {i} has an inconsistent buffer or statistics"));
+                return Err(format!(
+                    "local models: slot {i} has an inconsistent buffer or statistics"
+                ));
             }
         }
         let mut is_dirty = vec![false; slots];
         for &s in &d.dirty {
             let Some(f) = is_dirty.get_mut(s as usize).filter(|f| !**f) else {
-                return Err(format!("local models: dirty slot {s} repeated or out of range"));
+                return Err(format!(
+                    "local models: dirty slot {s} repeated or out of range"
+                ));
             };
             *f = true;
         }

@@ -307,7 +307,9 @@ impl TryFrom<WorldModelData> for WorldModel {
     type Error = String;
 
     fn try_from(d: WorldModelData) -> Result<Self, String> {
-        d.cfg.validate().map_err(|e| format!("world model config: {e}"))?;
+        d.cfg
+            .validate()
+            .map_err(|e| format!("world model config: {e}"))?;
         if d.itm.e_max_sq() != d.cfg.e_max_sq() || !d.models.matches_config(&d.cfg) {
             return Err("world model: the map or the local models disagree with the config".into());
         }
@@ -703,7 +705,12 @@ mod tests {
     /// Saves `wm` (to a file and to bytes), loads both, then runs `steps` more random-walk steps
     /// on all three with the same inputs: bit-identical reports, dirty slots, parameters, Adam
     /// state, buffers, statistics and edges, and the whole serialised state equal at the end.
-    fn continue_and_compare(wm: &mut WorldModel, rng: &mut Pcg64, pos: &mut [Latent], steps: usize) {
+    fn continue_and_compare(
+        wm: &mut WorldModel,
+        rng: &mut Pcg64,
+        pos: &mut [Latent],
+        steps: usize,
+    ) {
         use crate::checkpoint::Checkpoint;
         let dir = std::env::temp_dir().join(format!("lagrasp-wm-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -731,7 +738,10 @@ mod tests {
         let (mb, vb) = back.models().adam_moments();
         assert_eq!(bits(wm.models().params()), bits(back.models().params()));
         assert_eq!((bits(m), bits(v)), (bits(mb), bits(vb)));
-        assert_eq!(bits(wm.itm().weights_flat()), bits(back.itm().weights_flat()));
+        assert_eq!(
+            bits(wm.itm().weights_flat()),
+            bits(back.itm().weights_flat())
+        );
         for s in 0..wm.itm().slots() as NodeId {
             assert_eq!(wm.models().stats(s), back.models().stats(s));
             assert_eq!(wm.models().buffer(s), back.models().buffer(s));
@@ -740,7 +750,10 @@ mod tests {
         // The whole state, RNGs, counters, dirty list and free list included.
         let all = wm.to_bytes().unwrap();
         assert!(all == back.to_bytes().unwrap(), "the loaded state differs");
-        assert!(all == back2.to_bytes().unwrap(), "the state from bytes differs");
+        assert!(
+            all == back2.to_bytes().unwrap(),
+            "the state from bytes differs"
+        );
     }
 
     /// Checkpoints right after a node removal (a free slot, reused after the load) and later in
@@ -795,8 +808,8 @@ mod tests {
             e_max: 3.0,
             ..cfg.clone()
         };
-        let bytes =
-            checkpoint::to_bytes("world-model", &(&other, a.itm(), a.models(), 1u64, 0u64)).unwrap();
+        let bytes = checkpoint::to_bytes("world-model", &(&other, a.itm(), a.models(), 1u64, 0u64))
+            .unwrap();
         let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("disagree with the config"), "{e}");
         // The same tuple with matching parts is a valid world model.
