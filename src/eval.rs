@@ -2,9 +2,61 @@
 
 use serde::Serialize;
 
+use crate::agent::cacla::Learner;
+use crate::gpu::ComputeDevice;
 use crate::policy::BaselinePolicy;
+use crate::render::Renderer;
 use crate::scene::SceneSpec;
 use crate::sim::VecEnv;
+
+/// The policies `eval` and `render` run: a baseline, or a trained actor (its mean action) that
+/// sees only the camera frames.
+pub enum EvalPolicy {
+    Baseline(BaselinePolicy),
+    Learned {
+        learner: Box<Learner>,
+        renderer: Box<Renderer>,
+        frames: Vec<u8>,
+    },
+}
+
+impl EvalPolicy {
+    /// `scripted`, `random` or `checkpoint:DIR` (the `policy.bin` of a `train` run).
+    pub fn parse(
+        spec: &str,
+        envs: usize,
+        seed: u64,
+        scene: &SceneSpec,
+        device: &ComputeDevice,
+    ) -> anyhow::Result<Self> {
+        if let Some(dir) = spec.strip_prefix("checkpoint:") {
+            let learner = crate::train::load_policy(std::path::Path::new(dir), device)?;
+            return Ok(Self::Learned {
+                learner: Box::new(learner),
+                renderer: Box::new(Renderer::new(device, scene)?),
+                frames: Vec::new(),
+            });
+        }
+        Ok(Self::Baseline(BaselinePolicy::parse(spec, envs, seed)?))
+    }
+
+    /// One action per environment of `env`.
+    pub fn act(&mut self, env: &VecEnv, out: &mut Vec<[f32; 2]>) -> anyhow::Result<()> {
+        match self {
+            Self::Baseline(p) => p.act(env, out),
+            Self::Learned {
+                learner,
+                renderer,
+                frames,
+            } => {
+                env.render(renderer, frames)?;
+                let phi = learner.encode(frames)?;
+                *out = learner.act_mean(&phi)?;
+            }
+        }
+        Ok(())
+    }
+}
 
 /// One finished episode.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -44,7 +96,7 @@ impl EvalSummary {
 /// episodes are not over-represented; the records come back in (env, episode) order.
 pub fn run_episodes(
     scene: &SceneSpec,
-    policy: &mut BaselinePolicy,
+    policy: &mut EvalPolicy,
     episodes: usize,
     envs: usize,
     seed: u64,
@@ -58,7 +110,7 @@ pub fn run_episodes(
     let mut per_env: Vec<Vec<EpisodeRecord>> = vec![Vec::new(); envs];
     let (mut actions, mut outs) = (Vec::new(), Vec::new());
     while per_env.iter().zip(&quota).any(|(r, &q)| r.len() < q) {
-        policy.act(&env, &mut actions);
+        policy.act(&env, &mut actions)?;
         env.step(&actions, &mut outs);
         for (i, o) in outs.iter().enumerate() {
             if o.done && per_env[i].len() < quota[i] {

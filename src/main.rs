@@ -9,12 +9,12 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use lagrasp::eval::{run_episodes, EvalSummary};
+use lagrasp::eval::{run_episodes, EvalPolicy, EvalSummary};
 use lagrasp::gpu::{ComputeDevice, DeviceChoice};
-use lagrasp::policy::{scripted_action, BaselinePolicy};
+use lagrasp::policy::BaselinePolicy;
 use lagrasp::render::{save_grid_png, Renderer, FRAME_LEN};
 use lagrasp::scene::SceneSpec;
-use lagrasp::sim::{GraspWorld, VecEnv};
+use lagrasp::sim::VecEnv;
 
 #[derive(Parser)]
 #[command(
@@ -77,9 +77,12 @@ enum Cmd {
         /// Random-policy steps to take before the snapshot (0 = first frames of episodes).
         #[arg(long, default_value_t = 0)]
         steps: usize,
-        /// Record one scripted episode, one frame per step, instead of a grid of environments.
+        /// Record one episode, one frame per step, instead of a grid of environments.
         #[arg(long)]
         episode: bool,
+        /// The policy of `--episode`: `scripted`, `random` or `checkpoint:DIR`.
+        #[arg(long, default_value = "scripted")]
+        policy: String,
         /// Upscaling factor of each 64x32 frame.
         #[arg(long, default_value_t = 6)]
         scale: usize,
@@ -90,7 +93,10 @@ enum Cmd {
     Eval {
         #[command(flatten)]
         common: Common,
-        /// `scripted` (privileged oracle) or `random`.
+        #[command(flatten)]
+        device: DeviceArgs,
+        /// `scripted` (privileged oracle), `random`, or `checkpoint:DIR` (a trained actor's mean
+        /// action, from frames only).
         #[arg(long, default_value = "scripted")]
         policy: String,
         #[arg(long, default_value_t = 100)]
@@ -122,9 +128,13 @@ enum Cmd {
         scene: Option<PathBuf>,
         #[command(flatten)]
         device: DeviceArgs,
-        /// Run directory: config.toml, metrics.csv, losses.csv.
+        /// Run directory: config.toml, metrics.csv, losses.csv, checkpoint.bin.
         #[arg(long, default_value = "runs/latest")]
         out: PathBuf,
+        /// Continue the run in DIR from its last checkpoint (its config.toml; `--episodes` may
+        /// raise the target).
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "variant", "envs", "seed", "out"])]
+        resume: Option<PathBuf>,
         /// Print the summary as one JSON object.
         #[arg(long)]
         json: bool,
@@ -245,11 +255,14 @@ fn main() -> Result<()> {
             scene,
             device,
             out,
+            resume,
             json,
         } => {
-            let mut cfg = match &config {
-                Some(p) => lagrasp::config::TrainConfig::load(p)?,
-                None => lagrasp::config::TrainConfig::default(),
+            let out = resume.clone().unwrap_or(out);
+            let mut cfg = match (&resume, &config) {
+                (Some(dir), _) => lagrasp::config::TrainConfig::load(&dir.join("config.toml"))?,
+                (None, Some(p)) => lagrasp::config::TrainConfig::load(p)?,
+                (None, None) => lagrasp::config::TrainConfig::default(),
             };
             if let Some(v) = variant {
                 cfg.variant = v;
@@ -267,7 +280,8 @@ fn main() -> Result<()> {
             let scene = SceneSpec::load_or_default(scene.as_deref())?;
             let dev = device.resolve()?;
             eprintln!(
-                "train: variant {:?}, {} episodes, {} envs, seed {}, device {}, out {}",
+                "train{}: variant {:?}, {} episodes, {} envs, seed {}, device {}, out {}",
+                if resume.is_some() { " (resumed)" } else { "" },
                 cfg.variant,
                 cfg.episodes,
                 cfg.envs,
@@ -275,7 +289,12 @@ fn main() -> Result<()> {
                 dev.describe(),
                 out.display()
             );
-            let s = lagrasp::train::run(cfg, &scene, &dev, &out, !json)?;
+            let opts = lagrasp::train::RunOptions {
+                progress: !json,
+                resume: resume.is_some(),
+                halt_after_checkpoint: None,
+            };
+            let s = lagrasp::train::run(cfg, &scene, &dev, &out, &opts)?;
             if json {
                 println!("{}", serde_json::to_string(&s)?);
             } else {
@@ -297,6 +316,7 @@ fn main() -> Result<()> {
             envs,
             steps,
             episode,
+            policy,
             scale,
             out,
         } => {
@@ -305,21 +325,20 @@ fn main() -> Result<()> {
             let mut renderer = Renderer::new(&dev, &scene)?;
             let mut frames = Vec::new();
             let cols = if episode {
-                let mut w = GraspWorld::new(std::sync::Arc::new(scene.clone()), common.seed);
-                let mut prims = vec![Default::default(); w.primitive_count()];
-                let per = prims.len();
-                let mut frame = Vec::new();
+                let mut env = VecEnv::new(&scene, 1, common.seed, 1)?;
+                let mut pol = EvalPolicy::parse(&policy, 1, common.seed, &scene, &dev)?;
+                let (mut actions, mut outs, mut frame) = (Vec::new(), Vec::new(), Vec::new());
                 loop {
-                    w.primitives(&mut prims);
-                    renderer.render_batch(&prims, per, &mut frame)?;
+                    env.render(&mut renderer, &mut frame)?;
                     frames.extend_from_slice(&frame);
-                    let o = w.step(scripted_action(&w.privileged(), scene.arm.max_step_deg));
+                    pol.act(&env, &mut actions)?;
+                    env.step(&actions, &mut outs);
+                    let o = outs[0];
                     if o.done {
-                        w.primitives(&mut prims);
-                        renderer.render_batch(&prims, per, &mut frame)?;
+                        env.render_final(&mut renderer, &mut frame)?;
                         frames.extend_from_slice(&frame);
                         eprintln!(
-                            "scripted episode: {} steps, return {}, success {}, toppled {}",
+                            "{policy} episode: {} steps, return {}, success {}, toppled {}",
                             o.episode_steps, o.episode_return, o.success, o.toppled
                         );
                         break;
@@ -348,13 +367,15 @@ fn main() -> Result<()> {
         }
         Cmd::Eval {
             common,
+            device,
             policy,
             episodes,
             envs,
             json,
         } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
-            let mut pol = BaselinePolicy::parse(&policy, envs, common.seed)?;
+            let dev = device.resolve()?;
+            let mut pol = EvalPolicy::parse(&policy, envs, common.seed, &scene, &dev)?;
             let t0 = std::time::Instant::now();
             let records = run_episodes(
                 &scene,

@@ -57,14 +57,14 @@ pub struct EpisodeRow {
 }
 
 /// Per-environment running totals of the current episode.
-#[derive(Clone, Default)]
+#[derive(Clone, Default, serde::Serialize, serde::Deserialize)]
 struct Running {
     int_return: f32,
     imagined: usize,
 }
 
 /// The running means of the latest updates (written to `losses.csv`).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Losses {
     pub rec: f32,
     pub critic: f32,
@@ -95,6 +95,83 @@ pub struct Trainer {
     pub episodes: usize,
     pub losses: Losses,
     started: Instant,
+    /// Wall time of the run before this process (a resumed run adds it).
+    wall_before: f64,
+    /// Rows of `metrics.csv` and `losses.csv` written so far (a resume keeps this many).
+    pub metrics_rows: u64,
+    pub losses_rows: u64,
+}
+
+/// The checkpoint file of a run directory.
+pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
+/// Its kind in the checkpoint container (`crate::checkpoint`).
+const CHECKPOINT_KIND: &str = "trainer";
+
+/// The policy file of a run directory: the networks alone, small, for `eval` and `render`.
+pub const POLICY_FILE: &str = "policy.bin";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct PolicyFile {
+    cacla: crate::agent::cacla::CaclaConfig,
+    learner: crate::agent::cacla::LearnerBytes,
+}
+
+/// The trained networks of the run in `dir` (its `policy.bin`), on `device`.
+pub fn load_policy(dir: &Path, device: &ComputeDevice) -> Result<Learner> {
+    let p = dir.join(POLICY_FILE);
+    let f: PolicyFile = crate::checkpoint::load(&p, "policy")?;
+    let burn_device = match device {
+        ComputeDevice::Cpu => burn::tensor::Device::flex(),
+        ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
+    };
+    Learner::from_bytes(f.cacla, &burn_device, &f.learner)
+        .with_context(|| format!("cannot restore the networks from {}", p.display()))
+}
+
+/// Everything a run needs to continue exactly where it stopped, borrowed for saving. The field
+/// order is the file's; [`TrainerState`] reads the same fields back.
+#[derive(serde::Serialize)]
+struct TrainerStateRef<'a> {
+    cfg: &'a TrainConfig,
+    env: Vec<crate::sim::WorldSnapshot>,
+    frames: &'a [u8],
+    learner: crate::agent::cacla::LearnerBytes,
+    world_model: &'a WorldModel,
+    imagination: &'a Imagination,
+    b_pixel: &'a PixelReplay,
+    b_latent: &'a LatentReplay,
+    rng: &'a Pcg64,
+    running: &'a [Running],
+    ae_budget: f64,
+    latent_budget: f64,
+    env_steps: u64,
+    episodes: usize,
+    losses: &'a Losses,
+    wall_s: f64,
+    metrics_rows: u64,
+    losses_rows: u64,
+}
+
+#[derive(serde::Deserialize)]
+struct TrainerState {
+    cfg: TrainConfig,
+    env: Vec<crate::sim::WorldSnapshot>,
+    frames: Vec<u8>,
+    learner: crate::agent::cacla::LearnerBytes,
+    world_model: WorldModel,
+    imagination: Imagination,
+    b_pixel: PixelReplay,
+    b_latent: LatentReplay,
+    rng: Pcg64,
+    running: Vec<Running>,
+    ae_budget: f64,
+    latent_budget: f64,
+    env_steps: u64,
+    episodes: usize,
+    losses: Losses,
+    wall_s: f64,
+    metrics_rows: u64,
+    losses_rows: u64,
 }
 
 impl Trainer {
@@ -135,6 +212,105 @@ impl Trainer {
             episodes: 0,
             losses: Losses::default(),
             started: Instant::now(),
+            wall_before: 0.0,
+            metrics_rows: 0,
+            losses_rows: 0,
+            cfg,
+        })
+    }
+
+    /// Writes the whole state to `path` atomically (temp file + rename): networks, optimisers,
+    /// world model, imagination RNGs, replay buffers, the worlds mid-episode, RNGs and counters.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let learner = self.learner.to_bytes()?;
+        if let Some(dir) = path.parent() {
+            crate::checkpoint::save(
+                &dir.join(POLICY_FILE),
+                "policy",
+                &PolicyFile {
+                    cacla: self.cfg.cacla.clone(),
+                    learner: learner.clone(),
+                },
+            )?;
+        }
+        let state = TrainerStateRef {
+            cfg: &self.cfg,
+            env: self.env.snapshots(),
+            frames: &self.frames,
+            learner,
+            world_model: &self.world_model,
+            imagination: &self.imagination,
+            b_pixel: &self.b_pixel,
+            b_latent: &self.b_latent,
+            rng: &self.rng,
+            running: &self.running,
+            ae_budget: self.ae_budget,
+            latent_budget: self.latent_budget,
+            env_steps: self.env_steps,
+            episodes: self.episodes,
+            losses: &self.losses,
+            wall_s: self.wall_s(),
+            metrics_rows: self.metrics_rows,
+            losses_rows: self.losses_rows,
+        };
+        crate::checkpoint::save(path, CHECKPOINT_KIND, &state)
+    }
+
+    /// A trainer continued from the checkpoint at `path` (its config is the one saved with it,
+    /// except `episodes`, which `episodes` may raise).
+    pub fn resume(
+        path: &Path,
+        scene: &SceneSpec,
+        device: &ComputeDevice,
+        episodes: Option<usize>,
+    ) -> Result<Self> {
+        let st: TrainerState = crate::checkpoint::load(path, CHECKPOINT_KIND)?;
+        let mut cfg = st.cfg;
+        if let Some(e) = episodes {
+            cfg.episodes = e;
+        }
+        cfg.validate()
+            .with_context(|| format!("the config saved in {}", path.display()))?;
+        anyhow::ensure!(
+            st.env.len() == cfg.envs && st.frames.len() == cfg.envs * FRAME_LEN,
+            "{}: the checkpoint holds {} worlds for {} environments",
+            path.display(),
+            st.env.len(),
+            cfg.envs
+        );
+        let threads = if cfg.threads == 0 {
+            std::thread::available_parallelism().map_or(1, |t| t.get())
+        } else {
+            cfg.threads
+        };
+        let env = VecEnv::restore(scene, &st.env, threads)?;
+        let renderer = Renderer::new(device, scene)?;
+        let burn_device = match device {
+            ComputeDevice::Cpu => burn::tensor::Device::flex(),
+            ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
+        };
+        let learner = Learner::from_bytes(cfg.cacla.clone(), &burn_device, &st.learner)
+            .with_context(|| format!("cannot restore the networks from {}", path.display()))?;
+        Ok(Self {
+            env,
+            renderer,
+            learner,
+            world_model: st.world_model,
+            imagination: st.imagination,
+            b_pixel: st.b_pixel,
+            b_latent: st.b_latent,
+            rng: st.rng,
+            frames: st.frames,
+            running: st.running,
+            ae_budget: st.ae_budget,
+            latent_budget: st.latent_budget,
+            env_steps: st.env_steps,
+            episodes: st.episodes,
+            losses: st.losses,
+            started: Instant::now(),
+            wall_before: st.wall_s,
+            metrics_rows: st.metrics_rows,
+            losses_rows: st.losses_rows,
             cfg,
         })
     }
@@ -277,7 +453,7 @@ impl Trainer {
                     steps: o.episode_steps,
                     imagined: run.imagined,
                     itm_nodes: self.world_model.nodes(),
-                    wall_s: self.started.elapsed().as_secs_f64(),
+                    wall_s: self.wall_s(),
                 });
                 self.episodes += 1;
             }
@@ -360,9 +536,9 @@ impl Trainer {
         Ok(())
     }
 
-    /// Seconds since the run started.
+    /// Seconds of training so far (over every process of a resumed run).
     pub fn wall_s(&self) -> f64 {
-        self.started.elapsed().as_secs_f64()
+        self.wall_before + self.started.elapsed().as_secs_f64()
     }
 }
 
@@ -378,9 +554,7 @@ impl RunFiles {
     pub fn create(dir: &Path, cfg: &TrainConfig) -> Result<Self> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
-        let cp = dir.join("config.toml");
-        std::fs::write(&cp, cfg.to_toml()?)
-            .with_context(|| format!("cannot write {}", cp.display()))?;
+        crate::checkpoint::write_atomic(dir.join("config.toml"), cfg.to_toml()?.as_bytes())?;
         let open = |name: &str, header: &str| -> Result<BufWriter<File>> {
             let p = dir.join(name);
             let mut f = BufWriter::new(
@@ -398,6 +572,36 @@ impl RunFiles {
                 "losses.csv",
                 "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates",
             )?,
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    /// Reopens the files of a run being resumed, keeping the header and the first
+    /// `metrics_rows` / `losses_rows` rows (rows written after the checkpoint are redone).
+    pub fn reopen(dir: &Path, metrics_rows: u64, losses_rows: u64) -> Result<Self> {
+        let keep = |name: &str, rows: u64| -> Result<BufWriter<File>> {
+            let p = dir.join(name);
+            let text = std::fs::read_to_string(&p)
+                .with_context(|| format!("cannot read {} to resume", p.display()))?;
+            let kept: Vec<&str> = text.lines().take(rows as usize + 1).collect();
+            anyhow::ensure!(
+                kept.len() == rows as usize + 1,
+                "{} has {} rows, but the checkpoint counted {rows}",
+                p.display(),
+                kept.len().saturating_sub(1)
+            );
+            let mut body = kept.join("\n");
+            body.push('\n');
+            crate::checkpoint::write_atomic(&p, body.as_bytes())?;
+            let f = std::fs::OpenOptions::new()
+                .append(true)
+                .open(&p)
+                .with_context(|| format!("cannot reopen {}", p.display()))?;
+            Ok(BufWriter::new(f))
+        };
+        Ok(Self {
+            metrics: keep("metrics.csv", metrics_rows)?,
+            losses: keep("losses.csv", losses_rows)?,
             dir: dir.to_path_buf(),
         })
     }
@@ -456,17 +660,37 @@ pub struct TrainSummary {
     pub itm_nodes: usize,
 }
 
-/// Runs a whole training job into `out`, with a progress bar when `progress` is set.
+/// How [`run`] runs.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Continue the run in `out` from its checkpoint instead of starting afresh.
+    pub resume: bool,
+    /// Stop right after the first checkpoint at or past this many episodes, as a kill would
+    /// (for tests of `--resume`).
+    pub halt_after_checkpoint: Option<usize>,
+}
+
+/// Runs a whole training job into `out` (or continues it with `opts.resume`), checkpointing
+/// every `checkpoint_every` episodes and at the end.
 pub fn run(
     cfg: TrainConfig,
     scene: &SceneSpec,
     device: &ComputeDevice,
     out: &Path,
-    progress: bool,
+    opts: &RunOptions,
 ) -> Result<TrainSummary> {
-    let mut files = RunFiles::create(out, &cfg)?;
-    let mut t = Trainer::new(cfg, scene, device)?;
-    let bar = if progress {
+    let ckpt = out.join(CHECKPOINT_FILE);
+    let (mut t, mut files) = if opts.resume {
+        let t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
+        let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows)?;
+        (t, files)
+    } else {
+        let files = RunFiles::create(out, &cfg)?;
+        (Trainer::new(cfg, scene, device)?, files)
+    };
+    let bar = if opts.progress {
         indicatif::ProgressBar::new(t.cfg.episodes as u64)
     } else {
         indicatif::ProgressBar::hidden()
@@ -477,7 +701,9 @@ pub fn run(
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let (mut sum_ret, mut successes, mut recent) = (0f64, 0usize, Vec::new());
+    let every = t.cfg.checkpoint_every;
+    let mut next_ckpt = (t.episodes / every + 1) * every;
+    let mut recent: Vec<bool> = Vec::new();
     while t.episodes < t.cfg.episodes {
         let rows = t.step()?;
         for r in &rows {
@@ -485,34 +711,61 @@ pub fn run(
                 continue;
             }
             files.episode(r)?;
-            sum_ret += r.ext_return as f64;
-            successes += r.success as usize;
+            t.metrics_rows += 1;
             recent.push(r.success);
         }
-        if !rows.is_empty() {
-            files.losses(&t)?;
-            files.flush()?;
-            let last: Vec<&bool> = recent.iter().rev().take(100).collect();
-            let rate = last.iter().filter(|&&&s| s).count() as f64 / last.len().max(1) as f64;
-            bar.set_position(t.episodes.min(t.cfg.episodes) as u64);
-            bar.set_message(format!(
-                "success(100) {:.0}%  {:.1} steps/s  nodes {}",
-                100.0 * rate,
-                t.env_steps as f64 / t.wall_s(),
-                t.world_model.nodes()
-            ));
+        if rows.is_empty() {
+            continue;
+        }
+        files.losses(&t)?;
+        t.losses_rows += 1;
+        files.flush()?;
+        let last: Vec<&bool> = recent.iter().rev().take(100).collect();
+        let rate = last.iter().filter(|&&&s| s).count() as f64 / last.len().max(1) as f64;
+        bar.set_position(t.episodes.min(t.cfg.episodes) as u64);
+        bar.set_message(format!(
+            "success(100) {:.0}%  {:.1} steps/s  nodes {}",
+            100.0 * rate,
+            t.env_steps as f64 / t.wall_s(),
+            t.world_model.nodes()
+        ));
+        if t.episodes >= next_ckpt && t.episodes < t.cfg.episodes {
+            t.save(&ckpt)?;
+            next_ckpt = (t.episodes / every + 1) * every;
+            if opts.halt_after_checkpoint.is_some_and(|h| t.episodes >= h) {
+                bar.abandon();
+                return Ok(summary(&t, out)?);
+            }
         }
     }
     bar.finish();
     files.flush()?;
-    let eps = t.cfg.episodes;
+    t.save(&ckpt)?;
+    summary(&t, out)
+}
+
+/// The summary of a run, from its `metrics.csv` (so a resumed run counts every episode).
+fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
+    let p = out.join("metrics.csv");
+    let text =
+        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let (mut n, mut sum_ret, mut successes) = (0usize, 0f64, 0usize);
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() < 5 {
+            continue;
+        }
+        n += 1;
+        sum_ret += f[2].parse::<f64>().unwrap_or(f64::NAN);
+        successes += (f[4] == "1") as usize;
+    }
     Ok(TrainSummary {
-        episodes: eps,
+        episodes: n,
         env_steps: t.env_steps,
         wall_s: t.wall_s(),
         env_steps_per_s: t.env_steps as f64 / t.wall_s(),
-        mean_ext_return: sum_ret / eps as f64,
-        success_rate: successes as f64 / eps as f64,
+        mean_ext_return: sum_ret / n.max(1) as f64,
+        success_rate: successes as f64 / n.max(1) as f64,
         itm_nodes: t.world_model.nodes(),
     })
 }

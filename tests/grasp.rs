@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use lagrasp::eval::run_episodes;
+use lagrasp::eval::{run_episodes, EvalPolicy};
 use lagrasp::policy::{scripted_action, BaselinePolicy};
 use lagrasp::render::cpu::CpuRenderer;
 use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML};
@@ -115,7 +115,7 @@ fn sweeping_fast_through_the_glass_topples_it() {
 #[test]
 fn episodes_never_exceed_max_steps() {
     let sc = SceneSpec::default_scene();
-    let mut pol = BaselinePolicy::parse("random", 4, 7).unwrap();
+    let mut pol = EvalPolicy::Baseline(BaselinePolicy::parse("random", 4, 7).unwrap());
     let rec = run_episodes(&sc, &mut pol, 40, 4, 7, 2).unwrap();
     assert_eq!(rec.len(), 40);
     assert!(rec.iter().all(|r| r.steps >= 1 && r.steps <= 50));

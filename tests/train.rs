@@ -3,6 +3,7 @@
 use lagrasp::config::TrainConfig;
 use lagrasp::gpu::ComputeDevice;
 use lagrasp::scene::SceneSpec;
+use lagrasp::train::{RunOptions, CHECKPOINT_FILE};
 
 /// A small, fast configuration: the paper's networks and world model, fewer pixel updates.
 pub fn small_config(seed: u64) -> TrainConfig {
@@ -41,9 +42,13 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
         &SceneSpec::default_scene(),
         &ComputeDevice::Cpu,
         &dir,
-        false,
+        &RunOptions::default(),
     )
     .unwrap();
+    assert!(
+        dir.join(CHECKPOINT_FILE).is_file(),
+        "no checkpoint at the end"
+    );
     assert_eq!(s.episodes, 8);
     assert!(s.env_steps >= 8, "{s:?}");
     let back = TrainConfig::load(&dir.join("config.toml")).unwrap();
@@ -71,5 +76,54 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     for v in &last[2..6] {
         let x: f32 = v.parse().unwrap();
         assert!(x.is_finite() && x >= 0.0, "loss {x}");
+    }
+}
+
+/// A run stopped right after a checkpoint (as a kill would) and resumed gives the same episodes
+/// as one that ran through, with the same seed.
+#[test]
+fn resume_continues_exactly_where_the_run_stopped() {
+    let base = std::env::temp_dir().join(format!("lagrasp-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (a, b) = (base.join("through"), base.join("killed"));
+    let cfg = TrainConfig {
+        episodes: 12,
+        ..small_config(5)
+    };
+    let sc = SceneSpec::default_scene();
+    let dev = ComputeDevice::Cpu;
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &a, &RunOptions::default()).unwrap();
+    let halted = RunOptions {
+        halt_after_checkpoint: Some(4),
+        ..Default::default()
+    };
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &b, &halted).unwrap();
+    let partial = read_csv(&b.join("metrics.csv"));
+    assert!(
+        partial.len() >= 4 && partial.len() < 12,
+        "{} rows",
+        partial.len()
+    );
+    // Rows written after the checkpoint but before the "kill" are redone on resume.
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(b.join("metrics.csv"))
+        .unwrap();
+    std::io::Write::write_all(&mut f, b"999,0,10,0,1,0,1,0,1,0.0\n").unwrap();
+    drop(f);
+    let resumed = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    lagrasp::train::run(cfg, &sc, &dev, &b, &resumed).unwrap();
+    let (ra, rb) = (
+        read_csv(&a.join("metrics.csv")),
+        read_csv(&b.join("metrics.csv")),
+    );
+    assert_eq!(ra.len(), 12);
+    assert_eq!(rb.len(), 12);
+    for (x, y) in ra.iter().zip(&rb) {
+        // Every column but the wall time.
+        assert_eq!(x[..9], y[..9], "episode rows differ");
     }
 }

@@ -15,8 +15,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use super::nets::{
-    actor, frames_to_tensor, polyak_update, rows_to_tensor, tensor_to_rows, tensor_to_vec,
-    AutoencoderCritic, Head, ACTIONS, LATENT,
+    actor, frames_to_tensor, initialise_now, polyak_update, rows_to_tensor, tensor_to_rows,
+    tensor_to_vec, AutoencoderCritic, Head, ACTIONS, LATENT,
 };
 
 /// Hyperparameters of the learner (paper §V unless said otherwise).
@@ -133,12 +133,20 @@ fn scalar(t: Tensor<1>, what: &str) -> Result<f32> {
 impl Learner {
     /// Fresh networks on `device` (made autodiff here), seeded by `seed`.
     pub fn new(cfg: CaclaConfig, device: &Device, seed: u64) -> Self {
+        // burn draws initial weights from the device's one global RNG: seed it and initialise
+        // under a lock, so learners built on other threads at the same time (parallel tests,
+        // several runs in one process) cannot interleave their draws.
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _guard = INIT.lock().unwrap_or_else(|p| p.into_inner());
         device.seed(seed);
         let device = device.clone().autodiff();
         let net = AutoencoderCritic::new(&device);
+        initialise_now(&net);
+        let actor = actor(&device);
+        initialise_now(&actor);
         let target = net.valid();
         Self {
-            actor: actor(&device),
+            actor,
             net_opt: adam(cfg.adam_eps),
             actor_opt: adam(cfg.adam_eps),
             cfg,

@@ -184,6 +184,19 @@ pub fn tensor_to_vec(t: Tensor<2>) -> anyhow::Result<Vec<f32>> {
         .map_err(|e| anyhow::anyhow!("cannot read a tensor back: {e:?}"))
 }
 
+/// Draws every parameter of `m` now. burn initialises parameters lazily, on first use, from the
+/// device's global RNG; forcing them at construction (under the learner's init lock) keeps the
+/// draws in a fixed order, so a seed gives the same networks whatever else runs meanwhile.
+pub fn initialise_now<M: Module>(m: &M) {
+    struct Force;
+    impl ModuleVisitor for Force {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
+    m.visit(&mut Force);
+}
+
 /// Collects a module's float parameters by id (the online network of a Polyak update).
 struct Collect(std::collections::HashMap<ParamId, TensorData>);
 
