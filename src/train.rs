@@ -734,7 +734,7 @@ pub fn run(
             next_ckpt = (t.episodes / every + 1) * every;
             if opts.halt_after_checkpoint.is_some_and(|h| t.episodes >= h) {
                 bar.abandon();
-                return Ok(summary(&t, out)?);
+                return summary(&t, out);
             }
         }
     }
