@@ -476,6 +476,26 @@ mod tests {
         assert!(e.contains("actor"), "{e}");
     }
 
+    /// A NaN reaching a loss stops the update with an error that says so.
+    #[test]
+    fn a_nan_loss_is_an_error() {
+        let mut l = Learner::new(CaclaConfig::default(), &Device::flex(), 2);
+        let phi: Vec<_> = (0..3).map(one_hot).collect();
+        let e = l
+            .latent_update(&LatentBatch {
+                phi: &phi,
+                phi_next: &phi,
+                a: &[[0.0; 2]; 3],
+                r: &[0.0, f32::NAN, 0.0],
+                terminal: &[false; 3],
+                weight: &[1.0; 3],
+            })
+            .err()
+            .expect("a NaN reward must not train")
+            .to_string();
+        assert!(e.contains("NaN") && e.contains("diverged"), "{e}");
+    }
+
     #[test]
     fn the_reconstruction_loss_falls_on_real_frames() {
         use crate::render::cpu::CpuRenderer;
