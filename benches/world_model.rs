@@ -3,8 +3,8 @@
 //! query among 1000 16-D ITM nodes. On rayon's global pool (all cores).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use lagrasp::world_model::bench::{fill_buffers, models_and_queries};
 use lagrasp::world_model::itm::{Itm, NodeId};
-use lagrasp::world_model::local_models::{LocalModels, Query, Transition};
 use lagrasp::world_model::{Latent, WorldModelConfig};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
@@ -12,19 +12,7 @@ use rand_pcg::Pcg64;
 fn bench(c: &mut Criterion) {
     let cfg = WorldModelConfig::default();
     let mut rng = Pcg64::seed_from_u64(1);
-    let mut lm = LocalModels::new(&cfg);
-    for s in 0..1000 {
-        lm.init_fresh(s, Pcg64::seed_from_u64(s as u64));
-    }
-    let queries: Vec<Query> = (0..4096)
-        .map(|_| {
-            Query::new(
-                rng.random_range(0..1000),
-                std::array::from_fn(|_| rng.random_range(0.0..2.0)),
-                std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-            )
-        })
-        .collect();
+    let (mut lm, queries) = models_and_queries(1000, 4096, 1);
     let mut out = Vec::new();
     let mut g = c.benchmark_group("local_models");
     g.throughput(Throughput::Elements(queries.len() as u64));
@@ -33,19 +21,7 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
 
-    for s in 0..64 {
-        for _ in 0..cfg.buffer_size {
-            lm.push_transition(
-                s,
-                Transition {
-                    phi: std::array::from_fn(|_| rng.random_range(0.0..2.0)),
-                    action: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-                    reward: rng.random_range(-1.0..1.0),
-                    next_phi: std::array::from_fn(|_| rng.random_range(0.0..2.0)),
-                },
-            );
-        }
-    }
+    fill_buffers(&mut lm, 64, cfg.buffer_size, &mut rng);
     let touched: Vec<NodeId> = (0..64).collect();
     c.bench_function(
         "local_models train 64 nodes x 10 steps (minibatch 16)",

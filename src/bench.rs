@@ -100,7 +100,7 @@ pub fn render_gpu(
     seconds: f64,
     seed: u64,
 ) -> anyhow::Result<Vec<serde_json::Value>> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = crate::sim::threads_or_all(0);
     let (env, _) = warmed_env(scene, envs, threads, seed, 3)?;
     let mut r = crate::render::gpu::GpuRenderer::new(ctx.clone(), scene)?;
     let (prims, per) = (env.primitives(), env.primitives_per_env());
@@ -159,11 +159,8 @@ pub fn learner(
     seed: u64,
 ) -> anyhow::Result<Vec<serde_json::Value>> {
     use crate::agent::cacla::{CaclaConfig, LatentBatch, Learner, PixelBatch};
-    let burn_device = match device {
-        crate::gpu::ComputeDevice::Cpu => burn::tensor::Device::flex(),
-        crate::gpu::ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
-    };
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let burn_device = device.burn_device()?;
+    let threads = crate::sim::threads_or_all(0);
     let (env, _) = warmed_env(scene, batch, threads, seed, 3)?;
     let mut frames = Vec::new();
     env.render_cpu(&CpuRenderer::new(scene), &mut frames);

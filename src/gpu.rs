@@ -96,6 +96,15 @@ impl ComputeDevice {
         matches!(self, Self::Gpu(_))
     }
 
+    /// burn's device for this choice: `flex` (pure-Rust CPU) or burn's wgpu backend on the shared
+    /// GPU context.
+    pub fn burn_device(&self) -> Result<burn::tensor::Device> {
+        match self {
+            Self::Cpu => Ok(burn::tensor::Device::flex()),
+            Self::Gpu(ctx) => ctx.burn_device(),
+        }
+    }
+
     /// `cpu`, or the adapter's name.
     pub fn describe(&self) -> String {
         match self {
@@ -268,6 +277,145 @@ impl GpuContext {
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+        Ok(())
+    }
+
+    /// A compute pipeline of `wgsl`'s `main` with one bind group: binding k of type `bindings[k]`.
+    pub fn compute_pipeline(
+        &self,
+        label: &str,
+        wgsl: &str,
+        bindings: &[wgpu::BufferBindingType],
+    ) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
+        let device = &self.device;
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(wgsl.into()),
+        });
+        let entries: Vec<_> = bindings
+            .iter()
+            .enumerate()
+            .map(|(k, &ty)| wgpu::BindGroupLayoutEntry {
+                binding: k as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(label),
+            entries: &entries,
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(label),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(label),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        (pipeline, layout)
+    }
+
+    /// A bind group of `layout` with `buffers[k]` (whole) at binding k.
+    pub fn bind_group(
+        &self,
+        label: &str,
+        layout: &wgpu::BindGroupLayout,
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
+        let entries: Vec<_> = buffers
+            .iter()
+            .enumerate()
+            .map(|(k, b)| wgpu::BindGroupEntry {
+                binding: k as u32,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(label),
+            layout,
+            entries: &entries,
+        })
+    }
+
+    /// The workgroup grid `(x, y)` for `groups` workgroups: x up to the per-dimension limit, the
+    /// rest wrapped into y (shaders index `wg.x + wg.y * num_workgroups.x`).
+    pub fn grid(&self, groups: u64) -> Result<(u32, u32)> {
+        let max_dim = self.device.limits().max_compute_workgroups_per_dimension as u64;
+        let gx = groups.clamp(1, max_dim);
+        let gy = groups.div_ceil(gx);
+        if gy > max_dim {
+            bail!(
+                "{groups} workgroups exceed this GPU's limit \
+                 `max_compute_workgroups_per_dimension` ({max_dim}) squared"
+            );
+        }
+        Ok((gx as u32, gy as u32))
+    }
+
+    /// Records one dispatch of `pipeline` with `bind_group` over `grid`, then `then` (e.g. a
+    /// copy to a readback buffer) in the same command buffer, and submits it.
+    pub fn dispatch(
+        &self,
+        label: &str,
+        pipeline: &wgpu::ComputePipeline,
+        bind_group: &wgpu::BindGroup,
+        grid: (u32, u32),
+        then: impl FnOnce(&mut wgpu::CommandEncoder),
+    ) {
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(label),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(pipeline);
+            pass.set_bind_group(0, bind_group, &[]);
+            pass.dispatch_workgroups(grid.0, grid.1, 1);
+        }
+        then(&mut enc);
+        self.queue.submit([enc.finish()]);
+    }
+
+    /// Waits for the GPU, maps the first `bytes` of the MAP_READ buffer `staging` (filled by
+    /// submitted work), hands them to `read`, and unmaps.
+    pub fn read_mapped(
+        &self,
+        staging: &wgpu::Buffer,
+        bytes: u64,
+        read: impl FnOnce(&[u8]),
+    ) -> Result<()> {
+        if bytes == 0 {
+            return Ok(());
+        }
+        let slice = staging.slice(..bytes);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|_| anyhow!("the GPU readback was dropped"))?
+            .map_err(|e| anyhow!("cannot map the GPU readback buffer: {e}"))?;
+        {
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| anyhow!("cannot read the GPU readback buffer: {e}"))?;
+            read(&view);
+        }
+        staging.unmap();
         Ok(())
     }
 

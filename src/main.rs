@@ -14,7 +14,7 @@ use lagrasp::gpu::{ComputeDevice, DeviceChoice};
 use lagrasp::policy::BaselinePolicy;
 use lagrasp::render::{save_grid_png, Renderer, FRAME_LEN};
 use lagrasp::scene::SceneSpec;
-use lagrasp::sim::VecEnv;
+use lagrasp::sim::{threads_or_all, VecEnv};
 
 #[derive(Parser)]
 #[command(
@@ -195,14 +195,6 @@ enum BenchKind {
 enum ScheduleArg {
     Stealing,
     Pinned,
-}
-
-fn threads_or_all(t: usize) -> usize {
-    if t == 0 {
-        std::thread::available_parallelism().map_or(1, |n| n.get())
-    } else {
-        t
-    }
 }
 
 fn main() -> Result<()> {

@@ -120,10 +120,7 @@ struct PolicyFile {
 pub fn load_policy(dir: &Path, device: &ComputeDevice) -> Result<Learner> {
     let p = dir.join(POLICY_FILE);
     let f: PolicyFile = crate::checkpoint::load(&p, "policy")?;
-    let burn_device = match device {
-        ComputeDevice::Cpu => burn::tensor::Device::flex(),
-        ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
-    };
+    let burn_device = device.burn_device()?;
     Learner::from_bytes(f.cacla, &burn_device, &f.learner)
         .with_context(|| format!("cannot restore the networks from {}", p.display()))
 }
@@ -179,17 +176,10 @@ impl Trainer {
     pub fn new(cfg: TrainConfig, scene: &SceneSpec, device: &ComputeDevice) -> Result<Self> {
         cfg.validate()?;
         let n = cfg.envs;
-        let threads = if cfg.threads == 0 {
-            std::thread::available_parallelism().map_or(1, |t| t.get())
-        } else {
-            cfg.threads
-        };
+        let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::new(scene, n, cfg.seed, threads)?;
         let mut renderer = Renderer::new(device, scene)?;
-        let burn_device = match device {
-            ComputeDevice::Cpu => burn::tensor::Device::flex(),
-            ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
-        };
+        let burn_device = device.burn_device()?;
         let learner = Learner::new(cfg.cacla.clone(), &burn_device, cfg.seed);
         let world_model = WorldModel::new(cfg.world_model.clone(), cfg.seed)?;
         let imagination = Imagination::new(cfg.variant, &cfg.world_model, n, cfg.seed);
@@ -278,17 +268,10 @@ impl Trainer {
             st.env.len(),
             cfg.envs
         );
-        let threads = if cfg.threads == 0 {
-            std::thread::available_parallelism().map_or(1, |t| t.get())
-        } else {
-            cfg.threads
-        };
+        let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::restore(scene, &st.env, threads)?;
         let renderer = Renderer::new(device, scene)?;
-        let burn_device = match device {
-            ComputeDevice::Cpu => burn::tensor::Device::flex(),
-            ComputeDevice::Gpu(ctx) => ctx.burn_device()?,
-        };
+        let burn_device = device.burn_device()?;
         let learner = Learner::from_bytes(cfg.cacla.clone(), &burn_device, &st.learner)
             .with_context(|| format!("cannot restore the networks from {}", path.display()))?;
         Ok(Self {
@@ -347,14 +330,16 @@ impl Trainer {
         self.env.step(&actions, &mut outs);
         let mut next_frames = Vec::new();
         self.env.render(&mut self.renderer, &mut next_frames)?;
-        let mut s_next = next_frames.clone();
+        // s_{t+1} is `next_frames` unless an episode ended: then a copy with its final frame.
+        let mut s_next = std::borrow::Cow::Borrowed(&next_frames[..]);
         if outs.iter().any(|o| o.done) {
             let mut finals = Vec::new();
             self.env.render_final(&mut self.renderer, &mut finals)?;
+            let s = s_next.to_mut();
             for (e, o) in outs.iter().enumerate() {
                 if o.done {
                     let r = e * FRAME_LEN..(e + 1) * FRAME_LEN;
-                    s_next[r.clone()].copy_from_slice(&finals[r]);
+                    s[r.clone()].copy_from_slice(&finals[r]);
                 }
             }
         }

@@ -490,8 +490,7 @@ mod tests {
                 terminal: &[false; 3],
                 weight: &[1.0; 3],
             })
-            .err()
-            .expect("a NaN reward must not train")
+            .expect_err("a NaN reward must not train")
             .to_string();
         assert!(e.contains("NaN") && e.contains("diverged"), "{e}");
     }

@@ -8,7 +8,7 @@
 
 use std::sync::Arc;
 
-use anyhow::{anyhow, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::{Camera, Light, Primitive, FRAME_H, FRAME_LEN, FRAME_W};
@@ -71,52 +71,14 @@ impl GpuRenderer {
     pub fn new(ctx: Arc<GpuContext>, scene: &SceneSpec) -> Result<Self> {
         ctx.require(&REQUIRED_LIMITS)
             .context("the GPU renderer cannot run on this adapter")?;
+        use wgpu::BufferBindingType as B;
+        let storage = |read_only| B::Storage { read_only };
+        let (pipeline, layout) = ctx.compute_pipeline(
+            "render",
+            include_str!("../../shaders/render.wgsl"),
+            &[B::Uniform, storage(true), storage(true), storage(false)],
+        );
         let device = &ctx.device;
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("render.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/render.wgsl").into()),
-        });
-        let storage = |binding, read_only| wgpu::BindGroupLayoutEntry {
-            binding,
-            visibility: wgpu::ShaderStages::COMPUTE,
-            ty: wgpu::BindingType::Buffer {
-                ty: wgpu::BufferBindingType::Storage { read_only },
-                has_dynamic_offset: false,
-                min_binding_size: None,
-            },
-            count: None,
-        };
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("render"),
-            entries: &[
-                wgpu::BindGroupLayoutEntry {
-                    binding: 0,
-                    visibility: wgpu::ShaderStages::COMPUTE,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
-                storage(1, true),
-                storage(2, true),
-                storage(3, false),
-            ],
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("render"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("render"),
-            layout: Some(&pipeline_layout),
-            module: &module,
-            entry_point: Some("main"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
         let camera = Camera::from_scene(scene);
         let light = Light::from_scene(scene);
         // The exact per-pixel ray directions of the CPU renderer.
@@ -194,28 +156,11 @@ impl GpuRenderer {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        self.bind_group = Some(device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("render"),
-            layout: &self.layout,
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: self.params.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: prims.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: self.dirs.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: frames.as_entire_binding(),
-                },
-            ],
-        }));
+        self.bind_group = Some(self.ctx.bind_group(
+            "render",
+            &self.layout,
+            &[&self.params, &prims, &self.dirs, &frames],
+        ));
         self.capacity = cap;
         self.prims = Some(prims);
         self.frames = Some(frames);
@@ -241,19 +186,10 @@ impl GpuRenderer {
             return Ok(());
         }
         self.ensure_capacity(n, per_env)?;
-        let groups = n as u64 * GROUPS_PER_ENV;
-        let max_dim = self
+        let grid = self
             .ctx
-            .device
-            .limits()
-            .max_compute_workgroups_per_dimension as u64;
-        let gx = groups.min(max_dim);
-        let gy = groups.div_ceil(gx);
-        ensure!(
-            gy <= max_dim,
-            "{n} environments need more workgroups than this GPU's limit \
-             `max_compute_workgroups_per_dimension` ({max_dim}) allows"
-        );
+            .grid(n as u64 * GROUPS_PER_ENV)
+            .with_context(|| format!("cannot render {n} environments in one dispatch"))?;
         let p = Params {
             eye: self.camera.eye.into(),
             n_envs: n as u32,
@@ -271,22 +207,9 @@ impl GpuRenderer {
             0,
             bytemuck::cast_slice(prims),
         );
-        let mut enc = self
-            .ctx
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("render"),
-            });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("render"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, self.bind_group.as_ref(), &[]);
-            pass.dispatch_workgroups(gx as u32, gy as u32, 1);
-        }
-        q.submit([enc.finish()]);
+        let bg = self.bind_group.as_ref().expect("sized");
+        self.ctx
+            .dispatch("render", &self.pipeline, bg, grid, |_| {});
         Ok(())
     }
 
@@ -319,22 +242,9 @@ impl GpuRenderer {
             });
         enc.copy_buffer_to_buffer(frames, 0, readback, 0, bytes);
         self.ctx.queue.submit([enc.finish()]);
-        let slice = readback.slice(..bytes);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.ctx.wait()?;
-        rx.recv()
-            .map_err(|_| anyhow!("the GPU readback was dropped"))?
-            .map_err(|e| anyhow!("cannot map the frame readback buffer: {e}"))?;
-        {
-            let view = slice
-                .get_mapped_range()
-                .map_err(|e| anyhow!("cannot read the frame readback buffer: {e}"))?;
-            out.copy_from_slice(&view);
-        }
-        readback.unmap();
+        self.ctx
+            .read_mapped(readback, bytes, |v| out.copy_from_slice(v))
+            .context("cannot read the frames back")?;
         Ok(())
     }
 

@@ -13,6 +13,15 @@ use super::world::{GraspWorld, StepOutcome, WorldSnapshot};
 use crate::render::{cpu::CpuRenderer, Primitive, Renderer, FRAME_LEN};
 use crate::scene::SceneSpec;
 
+/// `t` worker threads, or all cores for 0.
+pub fn threads_or_all(t: usize) -> usize {
+    if t == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        t
+    }
+}
+
 /// The seed of environment `index` under master seed `master` (SplitMix64 of both).
 pub fn env_seed(master: u64, index: u64) -> u64 {
     splitmix64(splitmix64(master) ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15))

@@ -7,5 +7,5 @@
 pub mod batch;
 pub mod world;
 
-pub use batch::{env_seed, Schedule, VecEnv};
+pub use batch::{env_seed, threads_or_all, Schedule, VecEnv};
 pub use world::{GraspWorld, Phase, PrivilegedState, StepOutcome, TraceRow, WorldSnapshot};

@@ -39,6 +39,24 @@ fn pool(threads: usize) -> anyhow::Result<rayon::ThreadPool> {
         .build()?)
 }
 
+/// Fills the transition buffers of slots `0..slots` with `per_slot` random transitions
+/// (φ, φ′ ∈ [0, 2)^16, a, r ∈ [-1, 1)).
+pub fn fill_buffers(lm: &mut LocalModels, slots: NodeId, per_slot: usize, rng: &mut Pcg64) {
+    for s in 0..slots {
+        for _ in 0..per_slot {
+            lm.push_transition(
+                s,
+                Transition {
+                    phi: std::array::from_fn(|_| rng.random_range(0.0..2.0)),
+                    action: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+                    reward: rng.random_range(-1.0..1.0),
+                    next_phi: std::array::from_fn(|_| rng.random_range(0.0..2.0)),
+                },
+            );
+        }
+    }
+}
+
 /// Local-model evaluations/s: batches of `batch` queries over `nodes` models on `threads` threads.
 pub fn local_models_eval(
     nodes: usize,
@@ -91,19 +109,7 @@ pub fn local_models_train(
     let cfg = WorldModelConfig::default();
     let (mut lm, _) = models_and_queries(nodes, 1, seed);
     let mut rng = Pcg64::seed_from_u64(seed ^ 1);
-    for s in 0..nodes as NodeId {
-        for _ in 0..cfg.buffer_size {
-            lm.push_transition(
-                s,
-                Transition {
-                    phi: std::array::from_fn(|_| rng.random_range(0.0..2.0)),
-                    action: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-                    reward: rng.random_range(-1.0..1.0),
-                    next_phi: std::array::from_fn(|_| rng.random_range(0.0..2.0)),
-                },
-            );
-        }
-    }
+    fill_buffers(&mut lm, nodes as NodeId, cfg.buffer_size, &mut rng);
     let all: Vec<NodeId> = (0..nodes as NodeId).collect();
     let pool = pool(threads)?;
     let (calls, secs) = pool.install(|| {

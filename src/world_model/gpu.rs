@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use anyhow::{anyhow, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use bytemuck::{Pod, Zeroable};
 
 use super::itm::NodeId;
@@ -92,47 +92,14 @@ impl GpuLocalModels {
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
         ctx.require(&REQUIRED_LIMITS)
             .context("the GPU local-model evaluator cannot run on this adapter")?;
-        let device = &ctx.device;
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("local_models.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(
-                include_str!("../../shaders/local_models.wgsl").into(),
-            ),
-        });
-        let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
-            binding,
-            visibility: wgpu::ShaderStages::COMPUTE,
-            ty: wgpu::BindingType::Buffer {
-                ty,
-                has_dynamic_offset: false,
-                min_binding_size: None,
-            },
-            count: None,
-        };
-        let storage = |read_only| wgpu::BufferBindingType::Storage { read_only };
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("local models"),
-            entries: &[
-                entry(0, wgpu::BufferBindingType::Uniform),
-                entry(1, storage(true)),
-                entry(2, storage(true)),
-                entry(3, storage(false)),
-            ],
-        });
-        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("local models"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("local models"),
-            layout: Some(&pl),
-            module: &module,
-            entry_point: Some("main"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
-        let uniform = device.create_buffer(&wgpu::BufferDescriptor {
+        use wgpu::BufferBindingType as B;
+        let storage = |read_only| B::Storage { read_only };
+        let (pipeline, layout) = ctx.compute_pipeline(
+            "local models",
+            include_str!("../../shaders/local_models.wgsl"),
+            &[B::Uniform, storage(true), storage(true), storage(false)],
+        );
+        let uniform = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("local models params"),
             size: std::mem::size_of::<Params>() as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
@@ -211,32 +178,16 @@ impl GpuLocalModels {
         grew |= self.out.ensure(&self.ctx, ob)?;
         self.readback.ensure(&self.ctx, ob)?;
         if grew || self.bind_group.is_none() {
-            self.bind_group = Some(
-                self.ctx
-                    .device
-                    .create_bind_group(&wgpu::BindGroupDescriptor {
-                        label: Some("local models"),
-                        layout: &self.layout,
-                        entries: &[
-                            wgpu::BindGroupEntry {
-                                binding: 0,
-                                resource: self.uniform.as_entire_binding(),
-                            },
-                            wgpu::BindGroupEntry {
-                                binding: 1,
-                                resource: self.weights.get().as_entire_binding(),
-                            },
-                            wgpu::BindGroupEntry {
-                                binding: 2,
-                                resource: self.queries.get().as_entire_binding(),
-                            },
-                            wgpu::BindGroupEntry {
-                                binding: 3,
-                                resource: self.out.get().as_entire_binding(),
-                            },
-                        ],
-                    }),
-            );
+            self.bind_group = Some(self.ctx.bind_group(
+                "local models",
+                &self.layout,
+                &[
+                    &self.uniform,
+                    self.weights.get(),
+                    self.queries.get(),
+                    self.out.get(),
+                ],
+            ));
         }
         let q = &self.ctx.queue;
         let p = Params {
@@ -246,53 +197,23 @@ impl GpuLocalModels {
         };
         q.write_buffer(&self.uniform, 0, bytemuck::bytes_of(&p));
         q.write_buffer(self.queries.get(), 0, bytemuck::cast_slice(queries));
-        let groups = (n as u64).div_ceil(WORKGROUP);
-        let max_dim = self
-            .ctx
-            .device
-            .limits()
-            .max_compute_workgroups_per_dimension as u64;
-        let gx = groups.min(max_dim);
-        let gy = groups.div_ceil(gx);
-        ensure!(gy <= max_dim, "{n} queries exceed the GPU's workgroup grid");
-        let mut enc = self
-            .ctx
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("local models"),
+        let grid = self.ctx.grid((n as u64).div_ceil(WORKGROUP))?;
+        let (res, staging) = (self.out.get(), self.readback.get());
+        let bg = self.bind_group.as_ref().expect("bound above");
+        self.ctx
+            .dispatch("local models", &self.pipeline, bg, grid, |enc| {
+                enc.copy_buffer_to_buffer(res, 0, staging, 0, ob)
             });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("local models"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, self.bind_group.as_ref(), &[]);
-            pass.dispatch_workgroups(gx as u32, gy as u32, 1);
-        }
-        enc.copy_buffer_to_buffer(self.out.get(), 0, self.readback.get(), 0, ob);
-        q.submit([enc.finish()]);
-        let slice = self.readback.get().slice(..ob);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.ctx.wait()?;
-        rx.recv()
-            .map_err(|_| anyhow!("the GPU readback was dropped"))?
-            .map_err(|e| anyhow!("cannot map the local-model outputs: {e}"))?;
-        {
-            let view = slice
-                .get_mapped_range()
-                .map_err(|e| anyhow!("cannot read the local-model outputs: {e}"))?;
-            let vals: &[f32] = bytemuck::cast_slice(&view);
-            out.extend(vals.chunks_exact(OUT).map(|c| {
-                let mut r = [0.0; OUT];
-                r.copy_from_slice(c);
-                r
-            }));
-        }
-        self.readback.get().unmap();
+        self.ctx
+            .read_mapped(staging, ob, |bytes| {
+                let vals: &[f32] = bytemuck::cast_slice(bytes);
+                out.extend(vals.chunks_exact(OUT).map(|c| {
+                    let mut r = [0.0; OUT];
+                    r.copy_from_slice(c);
+                    r
+                }));
+            })
+            .context("cannot read the local-model outputs back")?;
         Ok(())
     }
 }
