@@ -150,7 +150,9 @@ fn warmed_env(
 }
 
 /// Learner updates/s on `device`: Eq. 5 (encoder, decoder, critic) at batch `batch` on real
-/// frames (`learner-ae`), and the latent critic + CACLA actor step (`learner-latent`).
+/// frames (`learner-ae`), and the latent critic + CACLA actor step (`learner-latent`). On the CPU
+/// the same two lines follow for burn's `flex` backend (`learner-ae-burn-flex`, ...) with the
+/// hand-written learner's speed-up over it, measured in the same run.
 pub fn learner(
     scene: &SceneSpec,
     device: &crate::gpu::ComputeDevice,
@@ -158,13 +160,18 @@ pub fn learner(
     seconds: f64,
     seed: u64,
 ) -> anyhow::Result<Vec<serde_json::Value>> {
-    use crate::agent::cacla::{CaclaConfig, LatentBatch, Learner, PixelBatch};
-    let burn_device = device.burn_device()?;
+    use crate::agent::cacla::{CaclaConfig, LatentBatch, Learner, LearnerBackend, PixelBatch};
     let threads = crate::sim::threads_or_all(0);
     let (env, _) = warmed_env(scene, batch, threads, seed, 3)?;
     let mut frames = Vec::new();
     env.render_cpu(&CpuRenderer::new(scene), &mut frames);
-    let mut l = Learner::new(CaclaConfig::default(), &burn_device, seed);
+    let mut backends = vec![("", LearnerBackend::for_device(device)?)];
+    if matches!(device, crate::gpu::ComputeDevice::Cpu) {
+        backends.push((
+            "-burn-flex",
+            LearnerBackend::Burn(burn::tensor::Device::flex()),
+        ));
+    }
     let (a, r, t, w) = (
         vec![[0.1f32, -0.2]; batch],
         vec![0.5f32; batch],
@@ -179,41 +186,59 @@ pub fn learner(
         terminal: &t,
         weight: &w,
     };
-    let phi = l.encode(&frames)?;
-    let lb = LatentBatch {
-        phi: &phi,
-        phi_next: &phi,
-        a: &a,
-        r: &r,
-        terminal: &t,
-        weight: &w,
-    };
-    let mut lines = Vec::new();
-    for (name, ae) in [("learner-ae", true), ("learner-latent", false)] {
-        let step = |l: &mut Learner| -> anyhow::Result<()> {
-            if ae {
-                l.pixel_update(&pb)?;
-            } else {
-                l.latent_update(&lb)?;
-            }
-            l.update_target();
-            Ok(())
+    let flop = crate::agent::cpu_learner::pixel_update_flop(batch);
+    let mut lines: Vec<serde_json::Value> = Vec::new();
+    for (suffix, backend) in backends {
+        let mut l = Learner::new(CaclaConfig::default(), &backend, seed)?;
+        let phi = l.encode(&frames)?;
+        let lb = LatentBatch {
+            phi: &phi,
+            phi_next: &phi,
+            a: &a,
+            r: &r,
+            terminal: &t,
+            weight: &w,
         };
-        step(&mut l)?; // warm up
-        let (mut n, t0) = (0u64, Instant::now());
-        while t0.elapsed().as_secs_f64() < seconds || n == 0 {
-            step(&mut l)?;
-            n += 1;
+        for (name, ae) in [("learner-ae", true), ("learner-latent", false)] {
+            let step = |l: &mut Learner| -> anyhow::Result<()> {
+                if ae {
+                    l.pixel_update(&pb)?;
+                } else {
+                    l.latent_update(&lb)?;
+                }
+                l.update_target();
+                Ok(())
+            };
+            step(&mut l)?; // warm up
+            let (mut n, t0) = (0u64, Instant::now());
+            while t0.elapsed().as_secs_f64() < seconds || n == 0 {
+                step(&mut l)?;
+                n += 1;
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            let mut line = json!({
+                "name": format!("{name}{suffix}"),
+                "batch": batch,
+                "threads": threads,
+                "device": device.describe(),
+                "learner": l.describe(),
+                "per_s": n as f64 / secs,
+                "ms_per_update": secs / n as f64 * 1e3,
+            });
+            if ae {
+                line["gflop_per_update"] = json!(flop / 1e9);
+                line["gflop_s"] = json!(flop * n as f64 / secs / 1e9);
+            }
+            lines.push(line);
         }
-        let secs = t0.elapsed().as_secs_f64();
-        lines.push(json!({
-            "name": name,
-            "batch": batch,
-            "threads": threads,
-            "device": device.describe(),
-            "per_s": n as f64 / secs,
-            "ms_per_update": secs / n as f64 * 1e3,
-        }));
+    }
+    // Speed-up of the hand-written learner over burn-flex, from this run's own lines.
+    if lines.len() == 4 {
+        for k in 0..2 {
+            let ratio = lines[k + 2]["ms_per_update"].as_f64().unwrap_or(f64::NAN)
+                / lines[k]["ms_per_update"].as_f64().unwrap_or(f64::NAN);
+            lines[k]["speedup_over_burn_flex"] = json!(ratio);
+        }
     }
     Ok(lines)
 }

@@ -27,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
-use crate::agent::cacla::{LatentBatch, Learner, PixelBatch};
+use crate::agent::cacla::{LatentBatch, Learner, LearnerBackend, PixelBatch};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
 use crate::config::TrainConfig;
 use crate::gpu::ComputeDevice;
@@ -113,15 +113,16 @@ pub const POLICY_FILE: &str = "policy.bin";
 #[derive(serde::Serialize, serde::Deserialize)]
 struct PolicyFile {
     cacla: crate::agent::cacla::CaclaConfig,
-    learner: crate::agent::cacla::LearnerBytes,
+    /// Flat networks: either learner loads them.
+    networks: crate::agent::cpu_learner::Networks,
 }
 
 /// The trained networks of the run in `dir` (its `policy.bin`), on `device`.
 pub fn load_policy(dir: &Path, device: &ComputeDevice) -> Result<Learner> {
     let p = dir.join(POLICY_FILE);
     let f: PolicyFile = crate::checkpoint::load(&p, "policy")?;
-    let burn_device = device.burn_device()?;
-    Learner::from_bytes(f.cacla, &burn_device, &f.learner)
+    let backend = LearnerBackend::for_device(device)?;
+    Learner::with_networks(f.cacla, &backend, &f.networks)
         .with_context(|| format!("cannot restore the networks from {}", p.display()))
 }
 
@@ -132,7 +133,7 @@ struct TrainerStateRef<'a> {
     cfg: &'a TrainConfig,
     env: Vec<crate::sim::WorldSnapshot>,
     frames: &'a [u8],
-    learner: crate::agent::cacla::LearnerBytes,
+    learner: crate::agent::cacla::LearnerState,
     world_model: &'a WorldModel,
     imagination: &'a Imagination,
     b_pixel: &'a PixelReplay,
@@ -154,7 +155,7 @@ struct TrainerState {
     cfg: TrainConfig,
     env: Vec<crate::sim::WorldSnapshot>,
     frames: Vec<u8>,
-    learner: crate::agent::cacla::LearnerBytes,
+    learner: crate::agent::cacla::LearnerState,
     world_model: WorldModel,
     imagination: Imagination,
     b_pixel: PixelReplay,
@@ -179,8 +180,11 @@ impl Trainer {
         let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::new(scene, n, cfg.seed, threads)?;
         let mut renderer = Renderer::new(device, scene)?;
-        let burn_device = device.burn_device()?;
-        let learner = Learner::new(cfg.cacla.clone(), &burn_device, cfg.seed);
+        let learner = Learner::new(
+            cfg.cacla.clone(),
+            &LearnerBackend::for_device(device)?,
+            cfg.seed,
+        )?;
         let world_model = WorldModel::new(cfg.world_model.clone(), cfg.seed)?;
         let imagination = Imagination::new(cfg.variant, &cfg.world_model, n, cfg.seed);
         let mut frames = Vec::new();
@@ -212,14 +216,14 @@ impl Trainer {
     /// Writes the whole state to `path` atomically (temp file + rename): networks, optimisers,
     /// world model, imagination RNGs, replay buffers, the worlds mid-episode, RNGs and counters.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let learner = self.learner.to_bytes()?;
+        let learner = self.learner.state()?;
         if let Some(dir) = path.parent() {
             crate::checkpoint::save(
                 &dir.join(POLICY_FILE),
                 "policy",
                 &PolicyFile {
                     cacla: self.cfg.cacla.clone(),
-                    learner: learner.clone(),
+                    networks: self.learner.networks(),
                 },
             )?;
         }
@@ -271,8 +275,8 @@ impl Trainer {
         let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::restore(scene, &st.env, threads)?;
         let renderer = Renderer::new(device, scene)?;
-        let burn_device = device.burn_device()?;
-        let learner = Learner::from_bytes(cfg.cacla.clone(), &burn_device, &st.learner)
+        let backend = LearnerBackend::for_device(device)?;
+        let learner = Learner::from_state(cfg.cacla.clone(), &backend, st.learner)
             .with_context(|| format!("cannot restore the networks from {}", path.display()))?;
         Ok(Self {
             env,

@@ -4,6 +4,8 @@
 //! themselves skipped, except when `CI=true` or `LAGRASP_REQUIRE_GPU=1`: then a missing adapter
 //! fails them, so a broken driver install cannot pass silently.
 
+mod common;
+
 use std::sync::Arc;
 
 use lagrasp::gpu::GpuContext;
@@ -294,4 +296,22 @@ fn gpu_local_models_equal_the_cpu_path() {
     assert_eq!(dirty, vec![3, 150, 299]);
     g.sync(&lm, &dirty).unwrap();
     check(&lm, &mut g);
+}
+
+/// The GPU learner (burn-wgpu on the shared device) against its CPU twin, the hand-written
+/// learner: same seed, same minibatches, same TD errors, losses and updated parameters.
+#[test]
+fn gpu_learner_equals_the_cpu_learner() {
+    let Some(ctx) = gpu("gpu_learner_equals_the_cpu_learner") else {
+        return;
+    };
+    let backend = lagrasp::agent::cacla::LearnerBackend::Burn(ctx.burn_device().unwrap());
+    let p = common::learner_parity(backend, 4, 2);
+    eprintln!("cpu vs burn-wgpu ({}): {p:?}", ctx.info.name);
+    assert!(
+        p.phi < 1e-4 && p.td_error < 1e-4 && p.losses < 1e-5,
+        "{p:?}"
+    );
+    assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
+    assert!(p.net_moved > 1e-3, "nothing trained: {p:?}");
 }

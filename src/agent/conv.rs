@@ -1,0 +1,510 @@
+//! The 3x3 convolutions of Fig. 1 (zero-padded "same", stride 1) over 32x64 planes, written by
+//! hand for the CPU learner ([`super::cpu_learner`]): the forward pass, the gradient with respect
+//! to the input and the gradient with respect to the weights.
+//!
+//! Why by hand: the layers have 3-16 channels, so the im2col + GEMM route of general CPU backends
+//! multiplies matrices of 8-144 columns and reaches ~10 GFLOP/s on these cores. Here every loop
+//! runs along a row of pixels instead: a block of output channels keeps 32 pixels of each in
+//! registers (`XW`), and the input rows stream past them, so any channel count vectorises.
+//!
+//! Planes are padded: each channel is a `(H + 2) x (W + 2)` array whose one-pixel border is zero
+//! and stays zero (kernels write interiors only), so no loop tests a boundary. Weights use burn's
+//! layout `[c_out, c_in, 3, 3]`, so the two learners exchange them unchanged.
+//!
+//! Each kernel is compiled once per [`Simd`] level by [`per_level!`] and picked at run time: the
+//! AVX-512 and AVX2 copies fuse multiply-adds, the portable one rounds twice. Each copy is its own
+//! (never inlined) function: inlined into a large caller, LLVM stops vectorising these loops.
+
+use crate::render::{FRAME_H, FRAME_W};
+
+/// Plane height (the frame's).
+pub const H: usize = FRAME_H;
+/// Plane width (the frame's).
+pub const W: usize = FRAME_W;
+/// Padded row length.
+pub const PW: usize = W + 2;
+/// Padded plane size.
+pub const PLANE: usize = (H + 2) * PW;
+/// Pixels of one row an accumulator block holds (two 16-lane registers with AVX-512).
+const XW: usize = 32;
+/// Pixels per weight-gradient accumulator (one 16-lane register).
+const GW: usize = 16;
+
+/// The vector instructions the CPU learner was compiled for at run time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Simd {
+    /// AVX-512F + FMA: 16 lanes.
+    Avx512,
+    /// AVX2 + FMA: 8 lanes.
+    Avx2,
+    /// Whatever the target's baseline is (SSE2 on x86-64), no fused multiply-add.
+    Portable,
+}
+
+impl Simd {
+    /// The best level this CPU has. `LAGRASP_SIMD=avx512|avx2|portable` lowers it (tests, benches).
+    pub fn detect() -> Self {
+        let best = Self::best();
+        match std::env::var("LAGRASP_SIMD").as_deref() {
+            Ok("portable") => Self::Portable,
+            Ok("avx2") if best != Self::Portable => Self::Avx2,
+            _ => best,
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn best() -> Self {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            Self::Avx512
+        } else if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            Self::Avx2
+        } else {
+            Self::Portable
+        }
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    fn best() -> Self {
+        Self::Portable
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Avx512 => "avx512",
+            Self::Avx2 => "avx2",
+            Self::Portable => "portable",
+        }
+    }
+}
+
+/// Defines `pub fn $name(simd: Simd, args..)` that runs `$imp::<FMA>(args..)` compiled for the
+/// given SIMD level (`$imp` must be `#[inline(always)]` so the target features reach its loops).
+macro_rules! per_level {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident : $t:ty),* $(,)?) => $imp:ident) => {
+        $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name(simd: $crate::agent::conv::Simd, $($a: $t),*) {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512vl,fma")]
+            #[inline(never)]
+            #[allow(clippy::too_many_arguments)]
+            fn avx512($($a: $t),*) {
+                $imp::<true>($($a),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            #[inline(never)]
+            #[allow(clippy::too_many_arguments)]
+            fn avx2($($a: $t),*) {
+                $imp::<true>($($a),*)
+            }
+            match simd {
+                // SAFETY: `Simd::detect` found these features on this CPU.
+                #[cfg(target_arch = "x86_64")]
+                $crate::agent::conv::Simd::Avx512 => unsafe { avx512($($a),*) },
+                // SAFETY: as above.
+                #[cfg(target_arch = "x86_64")]
+                $crate::agent::conv::Simd::Avx2 => unsafe { avx2($($a),*) },
+                _ => $imp::<false>($($a),*),
+            }
+        }
+    };
+}
+pub(crate) use per_level;
+
+/// a·b + c, fused when `FMA`.
+#[inline(always)]
+pub fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// Index of interior pixel (y, x) in a padded plane.
+#[inline(always)]
+pub fn at(y: usize, x: usize) -> usize {
+    (y + 1) * PW + x + 1
+}
+
+/// What a kernel does to a sum before storing it.
+#[derive(Clone, Copy)]
+pub enum Store<'a> {
+    /// Store it.
+    Linear,
+    /// max(0, sum): a ReLU layer.
+    Relu,
+    /// sum where `mask[same index] > 0`, else 0: ReLU's backward pass through the given
+    /// activations (planes laid out like the output).
+    Mask(&'a [f32]),
+}
+
+/// `c` padded planes of zeros.
+pub fn planes(c: usize) -> Vec<f32> {
+    vec![0.0; c * PLANE]
+}
+
+per_level! {
+    /// Forward pass: `out[co] = bias[co] + Σ_{ci,ky,kx} w[co, ci, ky, kx] · in[ci](y+ky−1, x+kx−1)`,
+    /// then `store`. `inp` holds `c_in` planes, `out` `c_out`.
+    pub fn forward(
+        inp: &[f32],
+        c_in: usize,
+        w: &[f32],
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        c_out: usize,
+        store: Store<'_>,
+    ) => forward_impl
+}
+
+#[inline(always)]
+fn forward_impl<const FMA: bool>(
+    inp: &[f32],
+    c_in: usize,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    c_out: usize,
+    store: Store,
+) {
+    debug_assert_eq!(w.len(), c_out * c_in * 9);
+    debug_assert!(inp.len() >= c_in * PLANE && out.len() >= c_out * PLANE);
+    let mut co = 0;
+    while co < c_out {
+        co += match c_out - co {
+            n if n >= 8 => fwd_block::<8, FMA>(inp, c_in, w, bias, co, out, store),
+            n if n >= 4 => fwd_block::<4, FMA>(inp, c_in, w, bias, co, out, store),
+            3 => fwd_block::<3, FMA>(inp, c_in, w, bias, co, out, store),
+            2 => fwd_block::<2, FMA>(inp, c_in, w, bias, co, out, store),
+            _ => fwd_block::<1, FMA>(inp, c_in, w, bias, co, out, store),
+        };
+    }
+}
+
+/// Output channels `co0..co0 + CO` of [`forward`]; returns `CO`.
+#[inline(always)]
+fn fwd_block<const CO: usize, const FMA: bool>(
+    inp: &[f32],
+    c_in: usize,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    co0: usize,
+    out: &mut [f32],
+    store: Store,
+) -> usize {
+    for y in 0..H {
+        for x0 in (0..W).step_by(XW) {
+            let mut acc = [[0.0f32; XW]; CO];
+            if let Some(b) = bias {
+                for (j, a) in acc.iter_mut().enumerate() {
+                    *a = [b[co0 + j]; XW];
+                }
+            }
+            for ci in 0..c_in {
+                let plane = &inp[ci * PLANE..(ci + 1) * PLANE];
+                let wb = &w[ci * 9..];
+                for ky in 0..3 {
+                    let row = &plane[(y + ky) * PW + x0..][..XW + 2];
+                    for kx in 0..3 {
+                        let seg: &[f32; XW] = row[kx..kx + XW].try_into().unwrap();
+                        for (j, a) in acc.iter_mut().enumerate() {
+                            let wv = wb[(co0 + j) * c_in * 9 + ky * 3 + kx];
+                            for l in 0..XW {
+                                a[l] = madd::<FMA>(seg[l], wv, a[l]);
+                            }
+                        }
+                    }
+                }
+            }
+            for (j, a) in acc.iter().enumerate() {
+                let base = (co0 + j) * PLANE + at(y, x0);
+                let o: &mut [f32; XW] = (&mut out[base..base + XW]).try_into().unwrap();
+                match store {
+                    Store::Linear => *o = *a,
+                    Store::Relu => {
+                        for l in 0..XW {
+                            o[l] = a[l].max(0.0);
+                        }
+                    }
+                    Store::Mask(m) => {
+                        let m: &[f32; XW] = m[base..base + XW].try_into().unwrap();
+                        for l in 0..XW {
+                            o[l] = if m[l] > 0.0 { a[l] } else { 0.0 };
+                        }
+                    }
+                }
+            }
+        }
+    }
+    CO
+}
+
+/// The weights of the input-gradient pass: `wt[ci, co, ky, kx] = w[co, ci, 2−ky, 2−kx]`, so that
+/// `∂L/∂in = forward(∂L/∂out, wt)` (a correlation with the flipped, transposed kernel).
+pub fn flip_transpose(w: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
+    let mut wt = vec![0.0; w.len()];
+    for co in 0..c_out {
+        for ci in 0..c_in {
+            for k in 0..9 {
+                wt[(ci * c_out + co) * 9 + (8 - k)] = w[(co * c_in + ci) * 9 + k];
+            }
+        }
+    }
+    wt
+}
+
+per_level! {
+    /// Weight gradients: `dw[co, ci, ky, kx] += Σ_{y,x} g[co](y, x) · in[ci](y+ky−1, x+kx−1)` and
+    /// `db[co] += Σ_{y,x} g[co](y, x)`, with `g` the gradient at the (pre-activation) output.
+    pub fn weight_grad(
+        inp: &[f32],
+        c_in: usize,
+        g: &[f32],
+        c_out: usize,
+        dw: &mut [f32],
+        db: &mut [f32],
+    ) => weight_grad_impl
+}
+
+#[inline(always)]
+fn weight_grad_impl<const FMA: bool>(
+    inp: &[f32],
+    c_in: usize,
+    g: &[f32],
+    c_out: usize,
+    dw: &mut [f32],
+    db: &mut [f32],
+) {
+    debug_assert_eq!(dw.len(), c_out * c_in * 9);
+    let mut co = 0;
+    while co < c_out {
+        co += if c_out - co >= 2 {
+            wgrad_block::<2, FMA>(inp, c_in, g, co, dw)
+        } else {
+            wgrad_block::<1, FMA>(inp, c_in, g, co, dw)
+        };
+    }
+    for (co, d) in db.iter_mut().enumerate().take(c_out) {
+        let mut acc = [0.0f32; GW];
+        for y in 0..H {
+            for x0 in (0..W).step_by(GW) {
+                let s = &g[co * PLANE + at(y, x0)..][..GW];
+                for l in 0..GW {
+                    acc[l] += s[l];
+                }
+            }
+        }
+        *d += acc.iter().sum::<f32>();
+    }
+}
+
+/// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only); returns `CO`.
+#[inline(always)]
+fn wgrad_block<const CO: usize, const FMA: bool>(
+    inp: &[f32],
+    c_in: usize,
+    g: &[f32],
+    co0: usize,
+    dw: &mut [f32],
+) -> usize {
+    for ci in 0..c_in {
+        let plane = &inp[ci * PLANE..(ci + 1) * PLANE];
+        let mut acc = [[[0.0f32; GW]; 9]; CO];
+        for y in 0..H {
+            for x0 in (0..W).step_by(GW) {
+                let gs: [&[f32; GW]; CO] = std::array::from_fn(|j| {
+                    let b = (co0 + j) * PLANE + at(y, x0);
+                    g[b..b + GW].try_into().unwrap()
+                });
+                for ky in 0..3 {
+                    let row = &plane[(y + ky) * PW + x0..][..GW + 2];
+                    for kx in 0..3 {
+                        let s: &[f32; GW] = row[kx..kx + GW].try_into().unwrap();
+                        for j in 0..CO {
+                            let a = &mut acc[j][ky * 3 + kx];
+                            for l in 0..GW {
+                                a[l] = madd::<FMA>(gs[j][l], s[l], a[l]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        for (j, taps) in acc.iter().enumerate() {
+            for (k, a) in taps.iter().enumerate() {
+                dw[((co0 + j) * c_in + ci) * 9 + k] += a.iter().sum::<f32>();
+            }
+        }
+    }
+    CO
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random_planes(c: usize, rng: &mut rand_pcg::Pcg64) -> Vec<f32> {
+        let mut p = planes(c);
+        for ch in 0..c {
+            for y in 0..H {
+                for x in 0..W {
+                    p[ch * PLANE + at(y, x)] = rng.random_range(-1.0..1.0);
+                }
+            }
+        }
+        p
+    }
+
+    /// The definition, one pixel at a time, with explicit bounds.
+    fn naive(inp: &[f32], c_in: usize, w: &[f32], b: &[f32], c_out: usize) -> Vec<f32> {
+        let mut out = planes(c_out);
+        for co in 0..c_out {
+            for y in 0..H as i64 {
+                for x in 0..W as i64 {
+                    let mut s = b[co] as f64;
+                    for ci in 0..c_in {
+                        for ky in 0..3i64 {
+                            for kx in 0..3i64 {
+                                let (yy, xx) = (y + ky - 1, x + kx - 1);
+                                if yy < 0 || xx < 0 || yy >= H as i64 || xx >= W as i64 {
+                                    continue;
+                                }
+                                let v = inp[ci * PLANE + at(yy as usize, xx as usize)];
+                                s += w[(co * c_in + ci) * 9 + (ky * 3 + kx) as usize] as f64
+                                    * v as f64;
+                            }
+                        }
+                    }
+                    out[co * PLANE + at(y as usize, x as usize)] = s as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn forward_matches_the_definition_and_keeps_borders_zero() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        for (c_in, c_out) in [(3, 16), (16, 8), (8, 4), (16, 3), (4, 4)] {
+            let inp = random_planes(c_in, &mut rng);
+            let w: Vec<f32> = (0..c_out * c_in * 9)
+                .map(|_| rng.random_range(-0.5..0.5))
+                .collect();
+            let b: Vec<f32> = (0..c_out).map(|_| rng.random_range(-0.5..0.5)).collect();
+            let want = naive(&inp, c_in, &w, &b, c_out);
+            for simd in [Simd::Portable, Simd::detect()] {
+                let mut got = planes(c_out);
+                forward(
+                    simd,
+                    &inp,
+                    c_in,
+                    &w,
+                    Some(&b),
+                    &mut got,
+                    c_out,
+                    Store::Linear,
+                );
+                let fma = simd.name();
+                let err = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f32::max);
+                assert!(err < 1e-5, "{c_in}->{c_out} fma={fma}: max error {err}");
+            }
+        }
+    }
+
+    /// <∂L/∂in, v> and Σ ∂L/∂w·u against the directional derivatives of L = <g, conv(in, w)>.
+    #[test]
+    fn gradients_are_the_adjoints_of_the_forward_pass() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(2);
+        let (c_in, c_out) = (5, 3);
+        let inp = random_planes(c_in, &mut rng);
+        let g = random_planes(c_out, &mut rng);
+        let w: Vec<f32> = (0..c_out * c_in * 9)
+            .map(|_| rng.random_range(-0.5..0.5))
+            .collect();
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
+        // L is linear in `in` and in `w`, so the adjoint identities are exact up to rounding.
+        let mut gin = planes(c_in);
+        let wt = flip_transpose(&w, c_in, c_out);
+        forward(
+            Simd::Portable,
+            &g,
+            c_out,
+            &wt,
+            None,
+            &mut gin,
+            c_in,
+            Store::Linear,
+        );
+        let v = random_planes(c_in, &mut rng);
+        let zero = vec![0.0; c_out];
+        let lhs: f64 = dot(&gin, &v);
+        let rhs: f64 = dot(&g, &naive(&v, c_in, &w, &zero, c_out));
+        assert!(
+            (lhs - rhs).abs() < 1e-3 * rhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+
+        let mut dw = vec![0.0; w.len()];
+        let mut db = vec![0.0; c_out];
+        weight_grad(Simd::detect(), &inp, c_in, &g, c_out, &mut dw, &mut db);
+        let u: Vec<f32> = (0..w.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let lhs: f64 = dot(&dw, &u);
+        let rhs: f64 = dot(&g, &naive(&inp, c_in, &u, &zero, c_out));
+        assert!(
+            (lhs - rhs).abs() < 1e-3 * rhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+        let ones = vec![0.0; w.len()];
+        let bias_dir = vec![1.0; c_out];
+        let rhs_b: f64 = dot(&g, &naive(&inp, c_in, &ones, &bias_dir, c_out));
+        let lhs_b: f64 = db.iter().map(|&d| d as f64).sum();
+        assert!((lhs_b - rhs_b).abs() < 1e-3 * rhs_b.abs().max(1.0));
+    }
+
+    #[test]
+    fn the_mask_store_is_relus_backward_pass() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let inp = random_planes(2, &mut rng);
+        let mask = random_planes(3, &mut rng);
+        let w: Vec<f32> = (0..3 * 2 * 9)
+            .map(|_| rng.random_range(-0.5..0.5))
+            .collect();
+        let mut lin = planes(3);
+        let mut masked = planes(3);
+        forward(
+            Simd::detect(),
+            &inp,
+            2,
+            &w,
+            None,
+            &mut lin,
+            3,
+            Store::Linear,
+        );
+        forward(
+            Simd::detect(),
+            &inp,
+            2,
+            &w,
+            None,
+            &mut masked,
+            3,
+            Store::Mask(&mask),
+        );
+        for i in 0..lin.len() {
+            let want = if mask[i] > 0.0 { lin[i] } else { 0.0 };
+            assert_eq!(masked[i], want);
+        }
+    }
+}

@@ -1,0 +1,1029 @@
+//! The CPU learner: the networks of Fig. 1 and the updates of Eq. 2-5, written by hand.
+//!
+//! It computes what [`super::burn_learner::BurnLearner`] computes (the same losses, gradients,
+//! Adam and Polyak rules, the same parameter layout and, for a seed, the same initial weights;
+//! `tests/learner.rs` compares the two), about 4x faster on a CPU than burn's `flex` backend:
+//!
+//! - the convolutions are [`super::conv`]'s row kernels, compiled for the CPU's [`Simd`] level;
+//! - each sample runs its whole forward and backward pass at once, so its ~0.9 MB of activations
+//!   stay in the core's L2 cache;
+//! - samples are split into fixed groups of [`GROUP`], each accumulating its own gradients, summed
+//!   in group order: the result does not depend on the number of threads.
+//!
+//! Parameters are one flat `Vec<f32>` per network, tensor after tensor in burn's visit order and
+//! layout ([`NET_SIZES`], [`ACTOR_SIZES`]): conv weights `[c_out, c_in, 3, 3]`, dense weights
+//! `[d_in, d_out]`.
+
+use std::ops::Range;
+
+use anyhow::{bail, Result};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::cacla::{CaclaConfig, LatentBatch, PixelBatch, UpdateStats};
+use super::conv::{self, at, madd, per_level, Simd, Store, H, PLANE, W};
+use super::nets::{ACTIONS, HEAD_HIDDEN, LATENT};
+use crate::render::FRAME_LEN;
+
+/// Pixels of one feature map.
+const HW: usize = H * W;
+/// Bottleneck feature maps (author code: conv 16 → 8 → 4; PAPER-NOTES).
+const BOT: usize = 4;
+/// Samples per gradient group (fixed, so sums do not depend on the thread count).
+pub const GROUP: usize = 8;
+/// Frames per parallel task of a forward-only pass.
+const ENCODE_CHUNK: usize = 4;
+
+/// Indices of the autoencoder-critic's tensors in [`NET_SIZES`] (burn's visit order).
+pub mod t {
+    pub const E1W: usize = 0;
+    pub const E1B: usize = 1;
+    pub const E2W: usize = 2;
+    pub const E2B: usize = 3;
+    pub const E3W: usize = 4;
+    pub const E3B: usize = 5;
+    pub const EFW: usize = 6;
+    pub const EFB: usize = 7;
+    pub const DFW: usize = 8;
+    pub const DFB: usize = 9;
+    pub const D1W: usize = 10;
+    pub const D1B: usize = 11;
+    pub const D2W: usize = 12;
+    pub const D2B: usize = 13;
+    pub const D3W: usize = 14;
+    pub const D3B: usize = 15;
+    pub const D4W: usize = 16;
+    pub const D4B: usize = 17;
+    pub const V1W: usize = 18;
+    pub const V1B: usize = 19;
+    pub const V2W: usize = 20;
+    pub const V2B: usize = 21;
+    /// The critic head's tensors (what a latent update trains).
+    pub const CRITIC: std::ops::Range<usize> = V1W..V2B + 1;
+}
+
+/// Sizes of f (3 convs + dense), g (dense + 4 convs) and V (dense 20 + dense 1), in order.
+pub const NET_SIZES: [usize; 22] = [
+    16 * 3 * 9,
+    16,
+    8 * 16 * 9,
+    8,
+    BOT * 8 * 9,
+    BOT,
+    BOT * HW * LATENT,
+    LATENT,
+    LATENT * BOT * HW,
+    BOT * HW,
+    4 * BOT * 9,
+    4,
+    8 * 4 * 9,
+    8,
+    16 * 8 * 9,
+    16,
+    3 * 16 * 9,
+    3,
+    LATENT * HEAD_HIDDEN,
+    HEAD_HIDDEN,
+    HEAD_HIDDEN,
+    1,
+];
+/// Sizes of the actor Ac: dense 20 (ReLU) → 2 (tanh).
+pub const ACTOR_SIZES: [usize; 4] = [
+    LATENT * HEAD_HIDDEN,
+    HEAD_HIDDEN,
+    HEAD_HIDDEN * ACTIONS,
+    ACTIONS,
+];
+
+const fn prefix<const N: usize, const M: usize>(sizes: [usize; N]) -> [usize; M] {
+    let mut off = [0; M];
+    let mut i = 0;
+    while i < N {
+        off[i + 1] = off[i] + sizes[i];
+        i += 1;
+    }
+    off
+}
+
+/// Offsets of the tensors in a network's flat vector.
+pub const NET_OFF: [usize; 23] = prefix::<22, 23>(NET_SIZES);
+pub const ACTOR_OFF: [usize; 5] = prefix::<4, 5>(ACTOR_SIZES);
+
+#[inline(always)]
+fn ten<'a>(v: &'a [f32], off: &[usize], i: usize) -> &'a [f32] {
+    &v[off[i]..off[i + 1]]
+}
+
+/// The three networks as flat vectors: what both learners can export and import.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Networks {
+    /// (f, g, V): [`NET_SIZES`].
+    pub net: Vec<f32>,
+    /// Ac: [`ACTOR_SIZES`].
+    pub actor: Vec<f32>,
+    /// (f′, g′, V′): the target copy, laid out like `net` (only f′ and V′ are used).
+    pub target: Vec<f32>,
+}
+
+impl Networks {
+    /// Checks the sizes (a checkpoint from another layout must not load).
+    pub fn check(&self) -> Result<()> {
+        let want = [
+            ("networks", self.net.len(), NET_OFF[22]),
+            ("actor", self.actor.len(), ACTOR_OFF[4]),
+            ("target", self.target.len(), NET_OFF[22]),
+        ];
+        for (what, got, want) in want {
+            if got != want {
+                bail!("the {what} have {got} parameters, the networks of Fig. 1 have {want}");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Adam as burn 0.22 computes it (β1 = 0.9, β2 = 0.999, no weight decay), with a step count per
+/// tensor, since the latent update steps only the critic head:
+/// θ ← θ − lr · m·√(1−β2^t)/(1−β1^t) / (√v + ε·√(1−β2^t)).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    steps: Vec<u32>,
+}
+
+const BETA1: f32 = 0.9;
+const BETA2: f32 = 0.999;
+
+impl Adam {
+    fn new(params: usize, tensors: usize) -> Self {
+        Self {
+            m: vec![0.0; params],
+            v: vec![0.0; params],
+            steps: vec![0; tensors],
+        }
+    }
+
+    /// One step of the tensors `which` (indices into `off`).
+    fn step(
+        &mut self,
+        p: &mut [f32],
+        g: &[f32],
+        off: &[usize],
+        which: Range<usize>,
+        lr: f32,
+        eps: f32,
+    ) {
+        for i in which {
+            self.steps[i] += 1;
+            let t = self.steps[i] as i32;
+            let bc2 = (1.0 - BETA2.powi(t)).sqrt();
+            let factor = bc2 / (1.0 - BETA1.powi(t));
+            let e = eps * bc2;
+            let r = off[i]..off[i + 1];
+            let (p, g) = (&mut p[r.clone()], &g[r.clone()]);
+            let (m, v) = (&mut self.m[r.clone()], &mut self.v[r]);
+            for k in 0..p.len() {
+                m[k] = m[k] * BETA1 + g[k] * (1.0 - BETA1);
+                v[k] = v[k] * BETA2 + g[k] * g[k] * (1.0 - BETA2);
+                p[k] -= lr * (m[k] * factor / (v[k].sqrt() + e));
+            }
+        }
+    }
+}
+
+/// Everything the CPU learner knows (checkpoints).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CpuLearnerState {
+    pub networks: Networks,
+    pub net_adam: Adam,
+    pub actor_adam: Adam,
+}
+
+/// The encoder's activations of one sample (padded planes, see [`conv`]).
+struct EncWork {
+    x: Vec<f32>,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+    h3: Vec<f32>,
+    phi: [f32; LATENT],
+}
+
+impl EncWork {
+    fn new() -> Self {
+        Self {
+            x: conv::planes(3),
+            h1: conv::planes(16),
+            h2: conv::planes(8),
+            h3: conv::planes(BOT),
+            phi: [0.0; LATENT],
+        }
+    }
+}
+
+/// One sample's activations and gradient planes.
+struct Work {
+    e: EncWork,
+    d0: Vec<f32>,
+    d1: Vec<f32>,
+    d2: Vec<f32>,
+    d3: Vec<f32>,
+    rec: Vec<f32>,
+    vh: [f32; HEAD_HIDDEN],
+    ga: Vec<f32>,
+    gb: Vec<f32>,
+}
+
+impl Work {
+    fn new() -> Self {
+        Self {
+            e: EncWork::new(),
+            d0: conv::planes(BOT),
+            d1: conv::planes(4),
+            d2: conv::planes(8),
+            d3: conv::planes(16),
+            rec: conv::planes(3),
+            vh: [0.0; HEAD_HIDDEN],
+            ga: conv::planes(16),
+            gb: conv::planes(16),
+        }
+    }
+}
+
+/// Weights rearranged once per update for the backward pass.
+struct Prepared {
+    /// Flipped, transposed kernels (input gradients) of conv e2, e3, d1..d4.
+    e2t: Vec<f32>,
+    e3t: Vec<f32>,
+    d1t: Vec<f32>,
+    d2t: Vec<f32>,
+    d3t: Vec<f32>,
+    d4t: Vec<f32>,
+    /// The encoder's dense weight transposed, `[16, 8192]`.
+    eft: Vec<f32>,
+}
+
+impl Prepared {
+    fn new(net: &[f32]) -> Self {
+        let w = |i| ten(net, &NET_OFF, i);
+        let efw = w(t::EFW);
+        let mut eft = vec![0.0; efw.len()];
+        for i in 0..BOT * HW {
+            for k in 0..LATENT {
+                eft[k * BOT * HW + i] = efw[i * LATENT + k];
+            }
+        }
+        Self {
+            e2t: conv::flip_transpose(w(t::E2W), 16, 8),
+            e3t: conv::flip_transpose(w(t::E3W), 8, BOT),
+            d1t: conv::flip_transpose(w(t::D1W), BOT, 4),
+            d2t: conv::flip_transpose(w(t::D2W), 4, 8),
+            d3t: conv::flip_transpose(w(t::D3W), 8, 16),
+            d4t: conv::flip_transpose(w(t::D4W), 16, 3),
+            eft,
+        }
+    }
+}
+
+/// Loss coefficients of one pixel minibatch of size B.
+#[derive(Clone, Copy)]
+struct Coef {
+    /// ∂(λ_rec·L_rec)/∂rec = rec_coef·(rec − s): 2λ_rec / (B·|s|).
+    rec: f32,
+    /// ∂(λ_critic·L_critic)/∂V = −critic_coef·w·δ: 2λ_critic / B.
+    critic: f32,
+}
+
+/// f(s): u8 frame → φ, leaving h1..h3 in `wk`.
+fn encoder(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
+    let w = |i| ten(net, &NET_OFF, i);
+    for c in 0..3 {
+        for y in 0..H {
+            let src = &frame[(c * H + y) * W..][..W];
+            let dst = &mut wk.x[c * PLANE + at(y, 0)..][..W];
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d = s as f32 * (1.0 / 255.0);
+            }
+        }
+    }
+    let relu = Store::Relu;
+    conv::forward(
+        simd,
+        &wk.x,
+        3,
+        w(t::E1W),
+        Some(w(t::E1B)),
+        &mut wk.h1,
+        16,
+        relu,
+    );
+    conv::forward(
+        simd,
+        &wk.h1,
+        16,
+        w(t::E2W),
+        Some(w(t::E2B)),
+        &mut wk.h2,
+        8,
+        relu,
+    );
+    conv::forward(
+        simd,
+        &wk.h2,
+        8,
+        w(t::E3W),
+        Some(w(t::E3B)),
+        &mut wk.h3,
+        BOT,
+        relu,
+    );
+    enc_dense(simd, &wk.h3, w(t::EFW), w(t::EFB), &mut wk.phi);
+}
+
+per_level! {
+    /// φ = relu(b + Σ_i h3_i·W[i, :]), h3 flattened as burn reshapes `[4, 32, 64]`.
+    fn enc_dense(h3: &[f32], fw: &[f32], fb: &[f32], phi: &mut [f32; LATENT]) => enc_dense_impl
+}
+
+#[inline(always)]
+fn enc_dense_impl<const FMA: bool>(h3: &[f32], fw: &[f32], fb: &[f32], phi: &mut [f32; LATENT]) {
+    let mut acc = [0.0f32; LATENT];
+    acc.copy_from_slice(fb);
+    for c in 0..BOT {
+        for y in 0..H {
+            let row = &h3[c * PLANE + at(y, 0)..][..W];
+            let wrow = &fw[(c * H + y) * W * LATENT..][..W * LATENT];
+            for (x, &h) in row.iter().enumerate() {
+                let wr: &[f32; LATENT] = wrow[x * LATENT..(x + 1) * LATENT].try_into().unwrap();
+                for k in 0..LATENT {
+                    acc[k] = madd::<FMA>(h, wr[k], acc[k]);
+                }
+            }
+        }
+    }
+    for k in 0..LATENT {
+        phi[k] = acc[k].max(0.0);
+    }
+}
+
+per_level! {
+    /// d0 = relu(b + Σ_k φ_k·W[k, :]) into 4 padded planes.
+    fn dec_dense(phi: &[f32; LATENT], dfw: &[f32], dfb: &[f32], d0: &mut [f32]) => dec_dense_impl
+}
+
+#[inline(always)]
+fn dec_dense_impl<const FMA: bool>(phi: &[f32; LATENT], dfw: &[f32], dfb: &[f32], d0: &mut [f32]) {
+    for c in 0..BOT {
+        for y in 0..H {
+            let j0 = (c * H + y) * W;
+            let mut acc = [0.0f32; W];
+            acc.copy_from_slice(&dfb[j0..j0 + W]);
+            for (k, &p) in phi.iter().enumerate() {
+                let wr: &[f32; W] = dfw[k * BOT * HW + j0..][..W].try_into().unwrap();
+                for x in 0..W {
+                    acc[x] = madd::<FMA>(p, wr[x], acc[x]);
+                }
+            }
+            let dst = &mut d0[c * PLANE + at(y, 0)..][..W];
+            for x in 0..W {
+                dst[x] = acc[x].max(0.0);
+            }
+        }
+    }
+}
+
+per_level! {
+    /// Backward pass of [`dec_dense`] from `g` (4 planes, already through the ReLU):
+    /// ∂W[k, j] += φ_k·g_j, ∂b_j += g_j, ∂φ_k += Σ_j W[k, j]·g_j.
+    fn dec_dense_back(
+        phi: &[f32; LATENT],
+        dfw: &[f32],
+        g: &[f32],
+        dw: &mut [f32],
+        db: &mut [f32],
+        gphi: &mut [f32; LATENT],
+    ) => dec_dense_back_impl
+}
+
+#[inline(always)]
+fn dec_dense_back_impl<const FMA: bool>(
+    phi: &[f32; LATENT],
+    dfw: &[f32],
+    g: &[f32],
+    dw: &mut [f32],
+    db: &mut [f32],
+    gphi: &mut [f32; LATENT],
+) {
+    let mut acc = [[0.0f32; W]; LATENT];
+    for c in 0..BOT {
+        for y in 0..H {
+            let j0 = (c * H + y) * W;
+            let gs: &[f32; W] = g[c * PLANE + at(y, 0)..][..W].try_into().unwrap();
+            let b: &mut [f32; W] = (&mut db[j0..j0 + W]).try_into().unwrap();
+            for x in 0..W {
+                b[x] += gs[x];
+            }
+            for k in 0..LATENT {
+                let p = phi[k];
+                let wr: &[f32; W] = dfw[k * BOT * HW + j0..][..W].try_into().unwrap();
+                let dr: &mut [f32; W] = (&mut dw[k * BOT * HW + j0..][..W]).try_into().unwrap();
+                let a = &mut acc[k];
+                for x in 0..W {
+                    dr[x] = madd::<FMA>(p, gs[x], dr[x]);
+                    a[x] = madd::<FMA>(wr[x], gs[x], a[x]);
+                }
+            }
+        }
+    }
+    for k in 0..LATENT {
+        gphi[k] += acc[k].iter().sum::<f32>();
+    }
+}
+
+per_level! {
+    /// Backward pass of [`enc_dense`] from ∂φ (through φ's ReLU): ∂W[i, k] += h3_i·∂φ_k,
+    /// ∂b += ∂φ, and ∂h3 = (Wᵀ∂φ) masked by h3 > 0 into `gh3` (4 planes). `eft` is W transposed.
+    fn enc_dense_back(
+        h3: &[f32],
+        eft: &[f32],
+        gphi: &[f32; LATENT],
+        dw: &mut [f32],
+        db: &mut [f32],
+        gh3: &mut [f32],
+    ) => enc_dense_back_impl
+}
+
+#[inline(always)]
+fn enc_dense_back_impl<const FMA: bool>(
+    h3: &[f32],
+    eft: &[f32],
+    gphi: &[f32; LATENT],
+    dw: &mut [f32],
+    db: &mut [f32],
+    gh3: &mut [f32],
+) {
+    for k in 0..LATENT {
+        db[k] += gphi[k];
+    }
+    for c in 0..BOT {
+        for y in 0..H {
+            let i0 = (c * H + y) * W;
+            let hrow: &[f32; W] = h3[c * PLANE + at(y, 0)..][..W].try_into().unwrap();
+            let mut gh = [0.0f32; W];
+            for k in 0..LATENT {
+                let wr: &[f32; W] = eft[k * BOT * HW + i0..][..W].try_into().unwrap();
+                for x in 0..W {
+                    gh[x] = madd::<FMA>(gphi[k], wr[x], gh[x]);
+                }
+            }
+            let drow = &mut dw[i0 * LATENT..][..W * LATENT];
+            for (x, &h) in hrow.iter().enumerate() {
+                let dr: &mut [f32; LATENT] = (&mut drow[x * LATENT..(x + 1) * LATENT])
+                    .try_into()
+                    .unwrap();
+                for k in 0..LATENT {
+                    dr[k] = madd::<FMA>(h, gphi[k], dr[k]);
+                }
+            }
+            let dst: &mut [f32; W] = (&mut gh3[c * PLANE + at(y, 0)..][..W]).try_into().unwrap();
+            for x in 0..W {
+                dst[x] = if hrow[x] > 0.0 { gh[x] } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// V(φ) = W2·relu(W1·φ + b1) + b2, leaving the hidden layer in `vh`.
+fn critic_head(net: &[f32], phi: &[f32; LATENT], vh: &mut [f32; HEAD_HIDDEN]) -> f32 {
+    let w = |i| ten(net, &NET_OFF, i);
+    dense_relu(w(t::V1W), w(t::V1B), phi, vh);
+    let (w2, b2) = (w(t::V2W), w(t::V2B));
+    b2[0] + vh.iter().zip(w2).map(|(h, w)| h * w).sum::<f32>()
+}
+
+/// h = relu(W·φ + b) for a `[LATENT, HEAD_HIDDEN]` weight.
+fn dense_relu(w: &[f32], b: &[f32], phi: &[f32; LATENT], h: &mut [f32; HEAD_HIDDEN]) {
+    h.copy_from_slice(b);
+    for (k, &p) in phi.iter().enumerate() {
+        for (j, hj) in h.iter_mut().enumerate() {
+            *hj += p * w[k * HEAD_HIDDEN + j];
+        }
+    }
+    for hj in h.iter_mut() {
+        *hj = hj.max(0.0);
+    }
+}
+
+/// Ac(φ) = tanh(W2·relu(W1·φ + b1) + b2).
+fn actor_head(actor: &[f32], phi: &[f32; LATENT], h: &mut [f32; HEAD_HIDDEN]) -> [f32; ACTIONS] {
+    let w = |i| ten(actor, &ACTOR_OFF, i);
+    dense_relu(w(0), w(1), phi, h);
+    let (w2, b2) = (w(2), w(3));
+    std::array::from_fn(|o| {
+        let z = b2[o]
+            + h.iter()
+                .enumerate()
+                .map(|(j, hj)| hj * w2[j * ACTIONS + o])
+                .sum::<f32>();
+        z.tanh()
+    })
+}
+
+/// Forward and backward pass of one pixel sample for Eq. 5, gradients added to `grads`.
+/// Returns (δ, Σ (rec − s)²).
+#[allow(clippy::too_many_arguments)]
+fn pixel_sample(
+    simd: Simd,
+    net: &[f32],
+    prep: &Prepared,
+    frame: &[u8],
+    y_td: f32,
+    weight: f32,
+    coef: Coef,
+    wk: &mut Work,
+    g: &mut [f32],
+) -> (f32, f32) {
+    let w = |i| ten(net, &NET_OFF, i);
+    let (relu, lin) = (Store::Relu, Store::Linear);
+    // ---- forward: f, g, V
+    encoder(simd, net, frame, &mut wk.e);
+    dec_dense(simd, &wk.e.phi, w(t::DFW), w(t::DFB), &mut wk.d0);
+    conv::forward(
+        simd,
+        &wk.d0,
+        BOT,
+        w(t::D1W),
+        Some(w(t::D1B)),
+        &mut wk.d1,
+        4,
+        relu,
+    );
+    conv::forward(
+        simd,
+        &wk.d1,
+        4,
+        w(t::D2W),
+        Some(w(t::D2B)),
+        &mut wk.d2,
+        8,
+        relu,
+    );
+    conv::forward(
+        simd,
+        &wk.d2,
+        8,
+        w(t::D3W),
+        Some(w(t::D3B)),
+        &mut wk.d3,
+        16,
+        relu,
+    );
+    conv::forward(
+        simd,
+        &wk.d3,
+        16,
+        w(t::D4W),
+        Some(w(t::D4B)),
+        &mut wk.rec,
+        3,
+        lin,
+    );
+    let v = critic_head(net, &wk.e.phi, &mut wk.vh);
+    let delta = y_td - v;
+
+    // ---- ∂/∂z of the sigmoid output: coef·(rec − s)·rec·(1 − rec), into ga (3 planes).
+    let mut sq = 0.0f32;
+    for c in 0..3 {
+        for y in 0..H {
+            let i0 = c * PLANE + at(y, 0);
+            for x in 0..W {
+                let r = 1.0 / (1.0 + (-wk.rec[i0 + x]).exp());
+                wk.rec[i0 + x] = r;
+                let d = r - wk.e.x[i0 + x];
+                sq += d * d;
+                wk.ga[i0 + x] = coef.rec * d * r * (1.0 - r);
+            }
+        }
+    }
+
+    // (∂W, ∂b) of conv or dense layer `wi` (its bias is `wi + 1`) in the gradient vector.
+    macro_rules! grad {
+        ($wi:expr) => {{
+            let (lo, hi) = g.split_at_mut(NET_OFF[$wi + 1]);
+            (
+                &mut lo[NET_OFF[$wi]..],
+                &mut hi[..NET_OFF[$wi + 2] - NET_OFF[$wi + 1]],
+            )
+        }};
+    }
+    // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4), dense 16→8192.
+    let (dw, db) = grad!(t::D4W);
+    conv::weight_grad(simd, &wk.d3, 16, &wk.ga, 3, dw, db);
+    conv::forward(
+        simd,
+        &wk.ga,
+        3,
+        &prep.d4t,
+        None,
+        &mut wk.gb,
+        16,
+        Store::Mask(&wk.d3),
+    );
+    let (dw, db) = grad!(t::D3W);
+    conv::weight_grad(simd, &wk.d2, 8, &wk.gb, 16, dw, db);
+    conv::forward(
+        simd,
+        &wk.gb,
+        16,
+        &prep.d3t,
+        None,
+        &mut wk.ga,
+        8,
+        Store::Mask(&wk.d2),
+    );
+    let (dw, db) = grad!(t::D2W);
+    conv::weight_grad(simd, &wk.d1, 4, &wk.ga, 8, dw, db);
+    conv::forward(
+        simd,
+        &wk.ga,
+        8,
+        &prep.d2t,
+        None,
+        &mut wk.gb,
+        4,
+        Store::Mask(&wk.d1),
+    );
+    let (dw, db) = grad!(t::D1W);
+    conv::weight_grad(simd, &wk.d0, BOT, &wk.gb, 4, dw, db);
+    conv::forward(
+        simd,
+        &wk.gb,
+        4,
+        &prep.d1t,
+        None,
+        &mut wk.ga,
+        BOT,
+        Store::Mask(&wk.d0),
+    );
+    let mut gphi = [0.0f32; LATENT];
+    let (dw, db) = grad!(t::DFW);
+    dec_dense_back(simd, &wk.e.phi, w(t::DFW), &wk.ga, dw, db, &mut gphi);
+
+    // ---- backward through V: ∂V = −coef·w·δ.
+    let gv = -coef.critic * weight * delta;
+    {
+        let w1 = w(t::V1W);
+        let w2 = w(t::V2W);
+        let mut gh = [0.0f32; HEAD_HIDDEN];
+        for j in 0..HEAD_HIDDEN {
+            g[NET_OFF[t::V2W] + j] += wk.vh[j] * gv;
+            gh[j] = if wk.vh[j] > 0.0 { w2[j] * gv } else { 0.0 };
+            g[NET_OFF[t::V1B] + j] += gh[j];
+        }
+        g[NET_OFF[t::V2B]] += gv;
+        for k in 0..LATENT {
+            let mut s = 0.0;
+            for j in 0..HEAD_HIDDEN {
+                g[NET_OFF[t::V1W] + k * HEAD_HIDDEN + j] += wk.e.phi[k] * gh[j];
+                s += w1[k * HEAD_HIDDEN + j] * gh[j];
+            }
+            gphi[k] += s;
+        }
+    }
+
+    // ---- backward through f: φ = relu(dense), then e3 (8→4), e2 (16→8), e1 (3→16).
+    for (gk, &pk) in gphi.iter_mut().zip(&wk.e.phi) {
+        if pk <= 0.0 {
+            *gk = 0.0;
+        }
+    }
+    let (dw, db) = grad!(t::EFW);
+    enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, dw, db, &mut wk.gb);
+    let (dw, db) = grad!(t::E3W);
+    conv::weight_grad(simd, &wk.e.h2, 8, &wk.gb, BOT, dw, db);
+    conv::forward(
+        simd,
+        &wk.gb,
+        BOT,
+        &prep.e3t,
+        None,
+        &mut wk.ga,
+        8,
+        Store::Mask(&wk.e.h2),
+    );
+    let (dw, db) = grad!(t::E2W);
+    conv::weight_grad(simd, &wk.e.h1, 16, &wk.ga, 8, dw, db);
+    conv::forward(
+        simd,
+        &wk.ga,
+        8,
+        &prep.e2t,
+        None,
+        &mut wk.gb,
+        16,
+        Store::Mask(&wk.e.h1),
+    );
+    let (dw, db) = grad!(t::E1W);
+    conv::weight_grad(simd, &wk.e.x, 3, &wk.gb, 16, dw, db);
+    (delta, sq)
+}
+
+/// The hand-written learner (see the module doc).
+pub struct CpuLearner {
+    pub cfg: CaclaConfig,
+    pub simd: Simd,
+    pub nets: Networks,
+    net_adam: Adam,
+    actor_adam: Adam,
+    /// Per-group scratch: activations and gradient sums.
+    works: Vec<Work>,
+    group_grads: Vec<Vec<f32>>,
+}
+
+impl CpuLearner {
+    /// A learner starting from `nets` (e.g. [`super::burn_learner::initial_networks`]).
+    pub fn new(cfg: CaclaConfig, nets: Networks) -> Result<Self> {
+        nets.check()?;
+        Ok(Self {
+            cfg,
+            simd: Simd::detect(),
+            net_adam: Adam::new(NET_OFF[22], 22),
+            actor_adam: Adam::new(ACTOR_OFF[4], 4),
+            nets,
+            works: Vec::new(),
+            group_grads: Vec::new(),
+        })
+    }
+
+    pub fn state(&self) -> CpuLearnerState {
+        CpuLearnerState {
+            networks: self.nets.clone(),
+            net_adam: self.net_adam.clone(),
+            actor_adam: self.actor_adam.clone(),
+        }
+    }
+
+    pub fn from_state(cfg: CaclaConfig, s: CpuLearnerState) -> Result<Self> {
+        let mut l = Self::new(cfg, s.networks)?;
+        if s.net_adam.m.len() != NET_OFF[22] || s.actor_adam.m.len() != ACTOR_OFF[4] {
+            bail!("the checkpoint's optimiser state does not fit the networks");
+        }
+        l.net_adam = s.net_adam;
+        l.actor_adam = s.actor_adam;
+        Ok(l)
+    }
+
+    /// f(s) of `params` (online or target) for u8 frames `[N, 3, 32, 64]`.
+    fn encode_with(&self, params: &[f32], frames: &[u8]) -> Vec<[f32; LATENT]> {
+        let simd = self.simd;
+        let chunks: Vec<Vec<[f32; LATENT]>> = frames
+            .par_chunks(FRAME_LEN * ENCODE_CHUNK)
+            .map(|c| {
+                let mut wk = EncWork::new();
+                c.chunks_exact(FRAME_LEN)
+                    .map(|f| {
+                        encoder(simd, params, f, &mut wk);
+                        wk.phi
+                    })
+                    .collect()
+            })
+            .collect();
+        chunks.concat()
+    }
+
+    /// φ = f(s) for u8 frames `[N, 3, 32, 64]`.
+    pub fn encode(&self, frames: &[u8]) -> Vec<[f32; LATENT]> {
+        self.encode_with(&self.nets.net, frames)
+    }
+
+    /// The actor's mean action Ac(φ).
+    pub fn act_mean(&self, phi: &[[f32; LATENT]]) -> Vec<[f32; ACTIONS]> {
+        let mut h = [0.0; HEAD_HIDDEN];
+        phi.iter()
+            .map(|p| actor_head(&self.nets.actor, p, &mut h))
+            .collect()
+    }
+
+    /// V(φ) of the online critic head.
+    pub fn value(&self, phi: &[[f32; LATENT]]) -> Vec<f32> {
+        let mut h = [0.0; HEAD_HIDDEN];
+        phi.iter()
+            .map(|p| critic_head(&self.nets.net, p, &mut h))
+            .collect()
+    }
+
+    /// y = r + γ (1 − terminal) V′(φ′), from the target critic.
+    fn td_targets(&self, phi_next: &[[f32; LATENT]], r: &[f32], terminal: &[bool]) -> Vec<f32> {
+        let mut h = [0.0; HEAD_HIDDEN];
+        phi_next
+            .iter()
+            .zip(r.iter().zip(terminal))
+            .map(|(p, (&r, &done))| {
+                let v = critic_head(&self.nets.target, p, &mut h);
+                if done {
+                    r
+                } else {
+                    r + self.cfg.gamma * v
+                }
+            })
+            .collect()
+    }
+
+    /// One Adam step of Eq. 5 on a pixel minibatch (see [`super::cacla::Learner::pixel_update`]).
+    pub fn pixel_update(&mut self, b: &PixelBatch) -> Result<UpdateStats> {
+        let n = b.r.len();
+        assert_eq!(b.s.len(), n * FRAME_LEN);
+        let phi_next = self.encode_with(&self.nets.target, b.s_next);
+        let y = self.td_targets(&phi_next, b.r, b.terminal);
+        let prep = Prepared::new(&self.nets.net);
+        let coef = Coef {
+            rec: 2.0 * self.cfg.lambda_rec / (n * FRAME_LEN) as f32,
+            critic: 2.0 * self.cfg.lambda_critic / n as f32,
+        };
+        let groups = n.div_ceil(GROUP);
+        while self.works.len() < groups {
+            self.works.push(Work::new());
+            self.group_grads.push(vec![0.0; NET_OFF[22]]);
+        }
+        let (simd, net) = (self.simd, &self.nets.net);
+        let per_group: Vec<(Vec<f32>, f32)> = self.works[..groups]
+            .par_iter_mut()
+            .zip(self.group_grads[..groups].par_iter_mut())
+            .enumerate()
+            .map(|(gi, (wk, g))| {
+                g.fill(0.0);
+                let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
+                let mut deltas = Vec::with_capacity(rows.len());
+                let mut sq = 0.0f32;
+                for i in rows {
+                    let f = &b.s[i * FRAME_LEN..(i + 1) * FRAME_LEN];
+                    let (yi, wi) = (y[i], b.weight[i]);
+                    let (d, s) = pixel_sample(simd, net, &prep, f, yi, wi, coef, wk, g);
+                    deltas.push(d);
+                    sq += s;
+                }
+                (deltas, sq)
+            })
+            .collect();
+        let mut td_error = Vec::with_capacity(n);
+        let mut sq = 0.0f64;
+        for (d, s) in per_group {
+            td_error.extend(d);
+            sq += s as f64;
+        }
+        let rec_loss = (sq / (n * FRAME_LEN) as f64) as f32;
+        let critic_loss = weighted_mse(&td_error, b.weight);
+        finite(rec_loss, "reconstruction loss")?;
+        finite(critic_loss, "critic loss")?;
+        // Σ over groups, in group order.
+        let (first, rest) = self.group_grads[..groups].split_at_mut(1);
+        let total = &mut first[0];
+        for g in rest.iter() {
+            for (a, b) in total.iter_mut().zip(g) {
+                *a += b;
+            }
+        }
+        self.net_adam.step(
+            &mut self.nets.net,
+            total,
+            &NET_OFF,
+            0..22,
+            self.cfg.lr_critic as f32,
+            self.cfg.adam_eps,
+        );
+        Ok(UpdateStats {
+            positive: td_error.iter().filter(|&&d| d > 0.0).count(),
+            rec_loss,
+            critic_loss,
+            td_error,
+            actor_loss: 0.0,
+        })
+    }
+
+    /// One latent step: the critic head on (φ, r, φ′) and CACLA's actor step where δ > 0.
+    pub fn latent_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
+        let n = b.r.len();
+        let y = self.td_targets(b.phi_next, b.r, b.terminal);
+        let mut g = vec![0.0f32; NET_OFF[22]];
+        let mut h = [0.0; HEAD_HIDDEN];
+        // The latent critic loss is mean(w·δ²) alone (no λ: Eq. 5 weighs the pixel update).
+        let coef = 2.0 / n as f32;
+        let mut td_error = Vec::with_capacity(n);
+        {
+            let net = &self.nets.net;
+            let w2 = ten(net, &NET_OFF, t::V2W);
+            for (i, &yi) in y.iter().enumerate() {
+                let v = critic_head(net, &b.phi[i], &mut h);
+                let delta = yi - v;
+                td_error.push(delta);
+                let gv = -coef * b.weight[i] * delta;
+                for j in 0..HEAD_HIDDEN {
+                    g[NET_OFF[t::V2W] + j] += h[j] * gv;
+                    let gh = if h[j] > 0.0 { w2[j] * gv } else { 0.0 };
+                    g[NET_OFF[t::V1B] + j] += gh;
+                    for k in 0..LATENT {
+                        g[NET_OFF[t::V1W] + k * HEAD_HIDDEN + j] += b.phi[i][k] * gh;
+                    }
+                }
+                g[NET_OFF[t::V2B]] += gv;
+            }
+        }
+        let critic_loss = weighted_mse(&td_error, b.weight);
+        finite(critic_loss, "latent critic loss")?;
+        self.net_adam.step(
+            &mut self.nets.net,
+            &g,
+            &NET_OFF,
+            t::CRITIC,
+            self.cfg.lr_critic as f32,
+            self.cfg.adam_eps,
+        );
+
+        // CACLA (Eq. 4): where δ > 0, regress Ac(φ) toward the action taken (mean squared error
+        // over the positive rows and both outputs).
+        let pos: Vec<usize> = (0..n).filter(|&i| td_error[i] > 0.0).collect();
+        let mut actor_loss = 0.0;
+        if !pos.is_empty() {
+            let mut ga = vec![0.0f32; ACTOR_OFF[4]];
+            let actor = &self.nets.actor;
+            let w2 = ten(actor, &ACTOR_OFF, 2);
+            let scale = 2.0 / (pos.len() * ACTIONS) as f32;
+            let mut sum = 0.0f64;
+            for &i in &pos {
+                let out = actor_head(actor, &b.phi[i], &mut h);
+                let mut gh = [0.0f32; HEAD_HIDDEN];
+                for o in 0..ACTIONS {
+                    let d = out[o] - b.a[i][o];
+                    sum += (d * d) as f64;
+                    let gz = scale * d * (1.0 - out[o] * out[o]);
+                    ga[ACTOR_OFF[3] + o] += gz;
+                    for j in 0..HEAD_HIDDEN {
+                        ga[ACTOR_OFF[2] + j * ACTIONS + o] += h[j] * gz;
+                        if h[j] > 0.0 {
+                            gh[j] += w2[j * ACTIONS + o] * gz;
+                        }
+                    }
+                }
+                for j in 0..HEAD_HIDDEN {
+                    ga[ACTOR_OFF[1] + j] += gh[j];
+                    for k in 0..LATENT {
+                        ga[k * HEAD_HIDDEN + j] += b.phi[i][k] * gh[j];
+                    }
+                }
+            }
+            actor_loss = (sum / (pos.len() * ACTIONS) as f64) as f32;
+            finite(actor_loss, "actor loss")?;
+            self.actor_adam.step(
+                &mut self.nets.actor,
+                &ga,
+                &ACTOR_OFF,
+                0..4,
+                self.cfg.lr_actor as f32,
+                self.cfg.adam_eps,
+            );
+        }
+        Ok(UpdateStats {
+            positive: pos.len(),
+            critic_loss,
+            actor_loss,
+            td_error,
+            rec_loss: 0.0,
+        })
+    }
+
+    /// θ′ ← τθ + (1−τ)θ′ for the whole target copy.
+    pub fn update_target(&mut self) {
+        let tau = self.cfg.tau;
+        for (t, o) in self.nets.target.iter_mut().zip(&self.nets.net) {
+            *t = *t * (1.0 - tau) + *o * tau;
+        }
+    }
+}
+
+fn weighted_mse(delta: &[f32], w: &[f32]) -> f32 {
+    let s: f64 = delta.iter().zip(w).map(|(d, w)| (w * d * d) as f64).sum();
+    (s / delta.len().max(1) as f64) as f32
+}
+
+fn finite(v: f32, what: &str) -> Result<()> {
+    if !v.is_finite() {
+        bail!("the {what} is {v}: training diverged");
+    }
+    Ok(())
+}
+
+/// Floating-point operations of one pixel update at batch `b` (2 per multiply-add): the target
+/// encoder on s′, the forward pass of f, g and V, the weight gradients of every layer and the
+/// input gradients of every layer but the first.
+pub fn pixel_update_flop(b: usize) -> f64 {
+    let conv = |ci: usize, co: usize| (HW * 9 * ci * co) as f64;
+    let dense = (BOT * HW * LATENT) as f64;
+    let head = (LATENT * HEAD_HIDDEN + HEAD_HIDDEN) as f64;
+    let e1 = conv(3, 16);
+    let enc_rest = conv(16, 8) + conv(8, BOT) + dense;
+    let dec = dense + conv(BOT, 4) + conv(4, 8) + conv(8, 16) + conv(16, 3);
+    let fwd = e1 + enc_rest + dec + head;
+    let bwd = 2.0 * fwd - e1;
+    let target = e1 + enc_rest + head;
+    2.0 * b as f64 * (fwd + bwd + target)
+}

@@ -1,0 +1,51 @@
+//! The hand-written CPU learner against burn's autodiff on the `flex` backend: the same seed
+//! gives the same networks, and the same minibatches give the same TD errors, losses and updated
+//! parameters (to float rounding). The GPU learner (burn-wgpu) is compared in `tests/gpu.rs`.
+
+mod common;
+
+use lagrasp::agent::cacla::LearnerBackend;
+
+#[test]
+fn the_cpu_learner_computes_what_burn_computes() {
+    let p = common::learner_parity(LearnerBackend::Burn(burn::tensor::Device::flex()), 12, 3);
+    eprintln!("cpu vs burn-flex: {p:?}");
+    assert!(p.phi < 1e-4, "{p:?}");
+    assert!(p.td_error < 1e-4, "{p:?}");
+    assert!(p.losses < 1e-5, "{p:?}");
+    // Three Adam steps move each parameter by up to ~3e-3 (lr 1e-3).
+    assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
+    assert!(
+        p.net_moved > 1e-3 && p.actor_moved > 1e-4,
+        "nothing trained: {p:?}"
+    );
+}
+
+/// Gradient sums run in fixed groups, so the thread count cannot change a bit of the result.
+#[test]
+fn the_cpu_learner_is_bit_identical_on_1_and_2_threads() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut l =
+                lagrasp::agent::cacla::Learner::new(Default::default(), &LearnerBackend::Cpu, 5)
+                    .unwrap();
+            let frames = common::frames(20);
+            let n = 20;
+            let b = lagrasp::agent::cacla::PixelBatch {
+                s: &frames,
+                s_next: &frames,
+                a: &vec![[0.2, -0.1]; n],
+                r: &(0..n).map(|i| i as f32 - 9.0).collect::<Vec<_>>(),
+                terminal: &vec![false; n],
+                weight: &vec![1.0; n],
+            };
+            let st = l.pixel_update(&b).unwrap();
+            (st.td_error, l.networks())
+        })
+    };
+    assert!(run(1) == run(2), "1 and 2 threads differ");
+}
