@@ -41,6 +41,17 @@ pub enum ImaginationKind {
     None,
 }
 
+impl ImaginationKind {
+    /// The CLI and config spelling: `la`, `static`, `none`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::La => "la",
+            Self::Static => "static",
+            Self::None => "none",
+        }
+    }
+}
+
 /// One imagined transition T_i^latent = (φ_i, a_i, r̂_i, φ̂_{i+1}) for B_latent.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]

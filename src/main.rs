@@ -107,6 +107,39 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Reproduce §V: Table I, Fig. 4 and Fig. 5 (3 variants × K seeds, LA at several D_max).
+    /// Finished runs are not redone; interrupted ones resume from their checkpoint.
+    Reproduce {
+        /// `paper` (10K episodes, 5 seeds), `cpu` (this 2-core machine, ~2 h), `smoke` (a minute).
+        #[arg(long, value_enum, default_value = "cpu")]
+        preset: lagrasp::reproduce::PresetName,
+        /// Seeds per variant (default: the preset's).
+        #[arg(long)]
+        seeds: Option<usize>,
+        /// Runs at once (default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[command(flatten)]
+        device: DeviceArgs,
+        /// Output folder: runs/, preset.toml, table1.md, fig4.png, fig5.png.
+        #[arg(long, default_value = "runs/reproduce")]
+        out: PathBuf,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Rebuild table1.md, fig4.png and fig5.png from the finished runs under DIR... (runs from
+    /// several machines merge).
+    Report {
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Where to write (default: the first DIR). Its preset.toml, if any, sets D_max and the
+        /// smoothing.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Train Deep ICAC (+ imagination) from pixels: Algorithm 2 over N environments.
     Train {
         /// TOML config (every field optional; paper defaults); the resolved one goes to DIR.
@@ -237,6 +270,52 @@ fn main() -> Result<()> {
                 }
                 println!("--device auto picks: {pick}");
             }
+        }
+        Cmd::Reproduce {
+            preset,
+            seeds,
+            jobs,
+            scene,
+            device,
+            out,
+            json,
+        } => {
+            let scene = SceneSpec::load_or_default(scene.as_deref())?;
+            let dev = device.resolve()?;
+            let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
+            let preset = lagrasp::reproduce::Preset::get(preset);
+            eprintln!(
+                "reproduce: preset {:?}, {} runs of {} episodes, {jobs} at once, device {}, out {}",
+                preset.name,
+                preset.runs().len() / preset.seeds * seeds.unwrap_or(preset.seeds),
+                preset.episodes,
+                dev.describe(),
+                out.display()
+            );
+            let opts = lagrasp::reproduce::ReproduceOptions {
+                seeds,
+                jobs,
+                verbose: true,
+            };
+            let s = lagrasp::reproduce::reproduce(preset, &scene, &dev, &out, &opts)?;
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!(
+                    "{} runs: {} already finished, {} resumed, {} started; {:.0} s. Wrote {}/table1.md, fig4.png, fig5.png",
+                    s.runs, s.skipped, s.resumed, s.started, s.wall_s, out.display()
+                );
+            }
+        }
+        Cmd::Report { dirs, out } => {
+            let out = out.unwrap_or_else(|| dirs[0].clone());
+            let s = lagrasp::report::report(&dirs, &out)?;
+            print!("{}", s.table);
+            eprintln!(
+                "{} finished runs; wrote {}/table1.md, fig4.png, fig5.png",
+                s.runs,
+                out.display()
+            );
         }
         Cmd::Train {
             config,

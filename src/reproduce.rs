@@ -1,0 +1,355 @@
+//! `lagrasp reproduce`: the experiments of §V (Table I, Fig. 4, Fig. 5) as one resumable job.
+//!
+//! A preset fixes the protocol: episodes per run, seeds, the D_max values of Fig. 5, and any
+//! scaling of the update ratios. Each (variant, D_max, seed) is one ordinary training run in
+//! `DIR/runs/<name>/` (the files `lagrasp train` writes), plus `done.json` when it finished.
+//! Running the command again skips finished runs and resumes interrupted ones from their
+//! checkpoint; `--jobs` runs that many at once. Afterwards [`crate::report`] writes `table1.md`,
+//! `fig4.png` and `fig5.png` from the finished runs.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+use crate::gpu::ComputeDevice;
+use crate::imagination::ImaginationKind;
+use crate::scene::SceneSpec;
+use crate::train::{RunOptions, CHECKPOINT_FILE};
+
+/// The marker a run writes when it finished (its [`crate::train::TrainSummary`]).
+pub const DONE_FILE: &str = "done.json";
+
+/// Which protocol `reproduce` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PresetName {
+    /// The paper's protocol (§V): 10K episodes of ≤ 50 steps, 5 seeds, the paper's ratios.
+    Paper,
+    /// Scaled to this 2-core CPU machine: fewer episodes and encoder updates (see [`Preset::cpu`]).
+    Cpu,
+    /// A minute end to end: plumbing, not learning.
+    Smoke,
+}
+
+/// A protocol: the runs to make and how to smooth their curves.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Preset {
+    pub name: PresetName,
+    /// Episodes per run.
+    pub episodes: usize,
+    /// Seeds per (variant, D_max): 1, 2, ... K.
+    pub seeds: usize,
+    /// D_max of Table I's static and LA runs (§V: 7).
+    pub d_max: usize,
+    /// D_max values of Fig. 5 (LA only; `d_max` is shared with the Table I runs).
+    pub fig5_d_max: Vec<usize>,
+    /// Moving-average window of Fig. 4 and 5, in episodes (paper: 250 over 10K episodes).
+    pub smoothing: usize,
+    /// Episodes at the end over which convergence is measured (Table I: 100).
+    pub convergence_window: usize,
+    /// The training config every run starts from (variant, D_max, seed and episodes are set
+    /// per run).
+    pub base: TrainConfig,
+}
+
+impl Preset {
+    pub fn get(name: PresetName) -> Self {
+        match name {
+            PresetName::Paper => Self::paper(),
+            PresetName::Cpu => Self::cpu(),
+            PresetName::Smoke => Self::smoke(),
+        }
+    }
+
+    /// §V: 10K episodes, 5 seeds, D_max 7, Fig. 5 with D_max ∈ {1, 2, 7, 10}, the paper's update
+    /// ratios (TrainConfig's defaults), a 250-episode moving average.
+    pub fn paper() -> Self {
+        Self {
+            name: PresetName::Paper,
+            episodes: 10_000,
+            seeds: 5,
+            d_max: 7,
+            fig5_d_max: vec![1, 2, 7, 10],
+            smoothing: 250,
+            convergence_window: 100,
+            base: TrainConfig::default(),
+        }
+    }
+
+    /// This 2-core machine in about 2 hours with `--jobs 2`: 3 seeds, 400 episodes per run, and
+    /// one encoder/decoder/critic update per 4 real transitions instead of 1 (the one expensive
+    /// update: ~53 ms at batch 64). The latent actor/critic (15 per transition) and local-model
+    /// ratios are the paper's. Smoothing scales with the episodes (250 × 400 / 10K = 10).
+    pub fn cpu() -> Self {
+        Self {
+            name: PresetName::Cpu,
+            episodes: 400,
+            seeds: 3,
+            d_max: 7,
+            fig5_d_max: vec![1, 2, 7, 10],
+            smoothing: 10,
+            convergence_window: 100,
+            base: TrainConfig {
+                ae_updates_per_transition: 0.25,
+                ..TrainConfig::default()
+            },
+        }
+    }
+
+    /// Plumbing in about a minute: 4 episodes, 2 seeds, small buffers and batches, few updates.
+    pub fn smoke() -> Self {
+        let mut base = TrainConfig {
+            envs: 4,
+            batch: 16,
+            pixel_buffer: 2_000,
+            latent_buffer: 8_000,
+            ae_updates_per_transition: 0.1,
+            latent_updates_per_transition: 1.0,
+            learning_starts: 32,
+            checkpoint_every: 2,
+            ..TrainConfig::default()
+        };
+        base.world_model.train_steps = 2;
+        Self {
+            name: PresetName::Smoke,
+            episodes: 4,
+            seeds: 2,
+            d_max: 7,
+            fig5_d_max: vec![1, 7],
+            smoothing: 2,
+            convergence_window: 2,
+            base,
+        }
+    }
+
+    /// Every run of the protocol: Table I's three variants at `d_max`, then Fig. 5's other
+    /// D_max values for LA; each for seeds 1..=K.
+    pub fn runs(&self) -> Vec<RunSpec> {
+        let mut specs = Vec::new();
+        let mut add = |variant, d_max| {
+            for seed in 1..=self.seeds as u64 {
+                specs.push(RunSpec {
+                    variant,
+                    d_max,
+                    seed,
+                });
+            }
+        };
+        add(ImaginationKind::None, self.d_max);
+        add(ImaginationKind::Static, self.d_max);
+        add(ImaginationKind::La, self.d_max);
+        for &d in &self.fig5_d_max {
+            if d != self.d_max {
+                add(ImaginationKind::La, d);
+            }
+        }
+        specs
+    }
+
+    /// The config of one run.
+    pub fn config(&self, r: &RunSpec) -> TrainConfig {
+        let mut c = self.base.clone();
+        c.variant = r.variant;
+        c.seed = r.seed;
+        c.episodes = self.episodes;
+        c.world_model.d_max = r.d_max;
+        c
+    }
+}
+
+/// One training run of a protocol.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RunSpec {
+    pub variant: ImaginationKind,
+    pub d_max: usize,
+    pub seed: u64,
+}
+
+impl RunSpec {
+    /// Its directory name, e.g. `la-d7-s2`.
+    pub fn name(&self) -> String {
+        format!("{}-d{}-s{}", self.variant.name(), self.d_max, self.seed)
+    }
+}
+
+/// How `reproduce` runs.
+#[derive(Clone, Debug)]
+pub struct ReproduceOptions {
+    /// Override the preset's seed count.
+    pub seeds: Option<usize>,
+    /// Runs at once.
+    pub jobs: usize,
+    /// Print a line as each run starts and ends.
+    pub verbose: bool,
+}
+
+/// What a `reproduce` call did.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ReproduceSummary {
+    pub runs: usize,
+    /// Finished before this call (not redone).
+    pub skipped: usize,
+    /// Continued from a checkpoint.
+    pub resumed: usize,
+    pub started: usize,
+    pub wall_s: f64,
+}
+
+/// Runs (or finishes) every run of `preset` under `out`, `opts.jobs` at a time, then writes the
+/// report. The preset is saved as `out/preset.toml`; a later call on the same `out` must name the
+/// same preset.
+pub fn reproduce(
+    mut preset: Preset,
+    scene: &SceneSpec,
+    device: &ComputeDevice,
+    out: &Path,
+    opts: &ReproduceOptions,
+) -> Result<ReproduceSummary> {
+    if let Some(k) = opts.seeds {
+        anyhow::ensure!(k >= 1, "--seeds must be at least 1");
+        preset.seeds = k;
+    }
+    std::fs::create_dir_all(out.join("runs"))
+        .with_context(|| format!("cannot create {}", out.display()))?;
+    let saved = out.join("preset.toml");
+    if saved.exists() {
+        let text = std::fs::read_to_string(&saved)
+            .with_context(|| format!("cannot read {}", saved.display()))?;
+        let old: Preset =
+            toml::from_str(&text).with_context(|| format!("invalid {}", saved.display()))?;
+        anyhow::ensure!(
+            old.name == preset.name && old.episodes == preset.episodes,
+            "{} holds the {:?} preset ({} episodes); this call asks for {:?} ({} episodes): \
+             use another --out",
+            out.display(),
+            old.name,
+            old.episodes,
+            preset.name,
+            preset.episodes
+        );
+    }
+    crate::checkpoint::write_atomic(&saved, toml::to_string(&preset)?.as_bytes())?;
+
+    let t0 = std::time::Instant::now();
+    let specs = preset.runs();
+    let next = AtomicUsize::new(0);
+    let summary = Mutex::new(ReproduceSummary {
+        runs: specs.len(),
+        ..Default::default()
+    });
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..opts.jobs.max(1).min(specs.len()) {
+            s.spawn(|| loop {
+                if first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
+                    return;
+                }
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                let Some(spec) = specs.get(i) else { return };
+                let dir = out.join("runs").join(spec.name());
+                let r = run_one(&preset, spec, scene, device, &dir, opts.verbose);
+                match r {
+                    Ok(what) => {
+                        if let Ok(mut s) = summary.lock() {
+                            match what {
+                                Outcome::Skipped => s.skipped += 1,
+                                Outcome::Resumed => s.resumed += 1,
+                                Outcome::Started => s.started += 1,
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        if let Ok(mut f) = first_error.lock() {
+                            f.get_or_insert(e.context(format!("run {}", dir.display())));
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().unwrap_or(None) {
+        return Err(e);
+    }
+    crate::report::report(&[out.to_path_buf()], out)?;
+    let mut s = summary.into_inner().unwrap_or_default();
+    s.wall_s = t0.elapsed().as_secs_f64();
+    Ok(s)
+}
+
+enum Outcome {
+    Skipped,
+    Resumed,
+    Started,
+}
+
+fn run_one(
+    preset: &Preset,
+    spec: &RunSpec,
+    scene: &SceneSpec,
+    device: &ComputeDevice,
+    dir: &Path,
+    verbose: bool,
+) -> Result<Outcome> {
+    if dir.join(DONE_FILE).exists() {
+        return Ok(Outcome::Skipped);
+    }
+    let resume = dir.join(CHECKPOINT_FILE).exists();
+    if verbose {
+        eprintln!(
+            "reproduce: {} {}",
+            if resume { "resuming" } else { "starting" },
+            spec.name()
+        );
+    }
+    let cfg = preset.config(spec);
+    let opts = RunOptions {
+        progress: false,
+        resume,
+        halt_after_checkpoint: None,
+    };
+    let summary = crate::train::run(cfg, scene, device, dir, &opts)?;
+    crate::checkpoint::write_atomic(
+        dir.join(DONE_FILE),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    if verbose {
+        eprintln!(
+            "reproduce: finished {} ({} episodes, mean return {:.3}, {:.0} s)",
+            spec.name(),
+            summary.episodes,
+            summary.mean_ext_return,
+            summary.wall_s
+        );
+    }
+    Ok(if resume {
+        Outcome::Resumed
+    } else {
+        Outcome::Started
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_list_table1_then_fig5_runs() {
+        let p = Preset::paper();
+        let runs = p.runs();
+        // 3 variants × 5 seeds + LA at D_max 1, 2, 10 × 5 seeds.
+        assert_eq!(runs.len(), 15 + 15);
+        assert_eq!(runs[0].name(), "none-d7-s1");
+        assert!(runs.iter().any(|r| r.name() == "la-d10-s5"));
+        let c = p.config(&runs[29]);
+        assert_eq!((c.episodes, c.world_model.d_max, c.seed), (10_000, 10, 5));
+        for p in [Preset::paper(), Preset::cpu(), Preset::smoke()] {
+            for r in p.runs() {
+                p.config(&r).validate().unwrap();
+            }
+        }
+    }
+}

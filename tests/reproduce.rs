@@ -1,0 +1,106 @@
+//! `lagrasp reproduce --preset smoke` end to end: the runs, the table and both figures; a second
+//! call redoes nothing; an interrupted run resumes; `report` rebuilds the same table.
+
+use std::path::Path;
+use std::process::Command;
+
+fn lagrasp(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args(args)
+        .env("LAGRASP_DEVICE", "cpu")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "lagrasp {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn png_size(p: &Path) -> (u32, u32) {
+    let img = image::open(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    (img.width(), img.height())
+}
+
+#[test]
+fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
+    let dir = std::env::temp_dir().join(format!("lagrasp-smoke-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let d = dir.to_str().unwrap();
+    let first: serde_json::Value = serde_json::from_str(&lagrasp(&[
+        "reproduce",
+        "--preset",
+        "smoke",
+        "--out",
+        d,
+        "--json",
+    ]))
+    .unwrap();
+    // 3 variants × 2 seeds + LA at D_max 1 × 2 seeds.
+    assert_eq!(first["runs"], 8);
+    assert_eq!(first["started"], 8);
+    let table = std::fs::read_to_string(dir.join("table1.md")).unwrap();
+    for want in ["Deep ICAC", "+ LA-imagination", "-2.039", "5.571", "2 × 4"] {
+        assert!(table.contains(want), "table1.md lacks {want}:\n{table}");
+    }
+    assert!(png_size(&dir.join("fig4.png")).0 > 100);
+    assert!(png_size(&dir.join("fig5.png")).0 > 100);
+    for run in ["none-d7-s1", "la-d1-s2"] {
+        let m = std::fs::read_to_string(dir.join("runs").join(run).join("metrics.csv")).unwrap();
+        assert_eq!(m.lines().count(), 1 + 4, "{run}: 4 episodes");
+    }
+
+    // Again: nothing is redone. With one run's done-marker gone it resumes that run only.
+    let again: serde_json::Value = serde_json::from_str(&lagrasp(&[
+        "reproduce",
+        "--preset",
+        "smoke",
+        "--out",
+        d,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(again["skipped"], 8);
+    std::fs::remove_file(dir.join("runs/la-d7-s2/done.json")).unwrap();
+    let resumed: serde_json::Value = serde_json::from_str(&lagrasp(&[
+        "reproduce",
+        "--preset",
+        "smoke",
+        "--out",
+        d,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(
+        (resumed["skipped"].clone(), resumed["resumed"].clone()),
+        (7.into(), 1.into())
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("table1.md")).unwrap(),
+        table
+    );
+
+    // `report` elsewhere, from the runs folder, rebuilds the same table (same preset file).
+    let other = dir.join("report");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::copy(dir.join("preset.toml"), other.join("preset.toml")).unwrap();
+    let printed = lagrasp(&["report", d, "--out", other.to_str().unwrap()]);
+    assert_eq!(
+        std::fs::read_to_string(other.join("table1.md")).unwrap(),
+        table
+    );
+    assert_eq!(printed, table);
+    assert!(png_size(&other.join("fig4.png")).0 > 100);
+
+    // A folder without finished runs is a clear error.
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args(["report", empty.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no finished runs"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
