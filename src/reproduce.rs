@@ -80,18 +80,19 @@ impl Preset {
         }
     }
 
-    /// This 2-core machine in about 2 hours with `--jobs 2`: 3 seeds, 400 episodes per run, and
-    /// one encoder/decoder/critic update per 4 real transitions instead of 1 (the one expensive
-    /// update: ~53 ms at batch 64). The latent actor/critic (15 per transition) and local-model
-    /// ratios are the paper's. Smoothing scales with the episodes (250 × 400 / 10K = 10).
+    /// This 2-core machine in 2-3 hours with `--jobs 2`: 3 seeds, 500 episodes per run (18 runs,
+    /// ≤ 450K environment steps), and one encoder/decoder/critic update per 4 real transitions
+    /// instead of 1 (the one expensive update: ~53 ms at batch 64). The latent actor/critic (15
+    /// per transition) and local-model ratios are the paper's. Smoothing scales with the
+    /// episodes (250 × 500 / 10K ≈ 12).
     pub fn cpu() -> Self {
         Self {
             name: PresetName::Cpu,
-            episodes: 400,
+            episodes: 500,
             seeds: 3,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
-            smoothing: 10,
+            smoothing: 12,
             convergence_window: 100,
             base: TrainConfig {
                 ae_updates_per_transition: 0.25,
