@@ -127,25 +127,25 @@ impl Preset {
         }
     }
 
-    /// Every run of the protocol: Table I's three variants at `d_max`, then Fig. 5's other
-    /// D_max values for LA; each for seeds 1..=K.
+    /// Every run of the protocol, seed by seed (so a partial reproduction has every variant):
+    /// Table I's three variants at `d_max`, then Fig. 5's other D_max values for LA.
     pub fn runs(&self) -> Vec<RunSpec> {
         let mut specs = Vec::new();
-        let mut add = |variant, d_max| {
-            for seed in 1..=self.seeds as u64 {
+        for seed in 1..=self.seeds as u64 {
+            let mut add = |variant, d_max| {
                 specs.push(RunSpec {
                     variant,
                     d_max,
                     seed,
-                });
-            }
-        };
-        add(ImaginationKind::None, self.d_max);
-        add(ImaginationKind::Static, self.d_max);
-        add(ImaginationKind::La, self.d_max);
-        for &d in &self.fig5_d_max {
-            if d != self.d_max {
-                add(ImaginationKind::La, d);
+                })
+            };
+            add(ImaginationKind::None, self.d_max);
+            add(ImaginationKind::Static, self.d_max);
+            add(ImaginationKind::La, self.d_max);
+            for &d in &self.fig5_d_max {
+                if d != self.d_max {
+                    add(ImaginationKind::La, d);
+                }
             }
         }
         specs
@@ -347,6 +347,8 @@ mod tests {
         assert!(runs.iter().any(|r| r.name() == "la-d10-s5"));
         let c = p.config(&runs[29]);
         assert_eq!((c.episodes, c.world_model.d_max, c.seed), (10_000, 10, 5));
+        assert_eq!(runs[1].name(), "static-d7-s1");
+        assert_eq!(runs[6].name(), "none-d7-s2");
         for p in [Preset::paper(), Preset::cpu(), Preset::smoke()] {
             for r in p.runs() {
                 p.config(&r).validate().unwrap();
