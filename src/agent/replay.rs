@@ -32,6 +32,13 @@ pub struct SumTree {
     min: Vec<f64>,
 }
 
+impl SumTree {
+    /// Bytes its arrays hold now (their capacity).
+    pub fn heap_bytes(&self) -> usize {
+        (self.sum.capacity() + self.min.capacity()) * std::mem::size_of::<f64>()
+    }
+}
+
 /// What a serialised [`SumTree`] holds: the leaf count and the sum and min leaves.
 #[derive(Serialize, Deserialize)]
 pub struct SumTreeData {
@@ -382,11 +389,18 @@ impl PixelReplay {
     }
 
     /// Stores one transition; `s` and `s_next` are `[3, 32, 64]` u8 frames.
+    /// The arrays grow geometrically up to exactly the capacity, never past it.
     pub fn push(&mut self, s: &[u8], a: [f32; 2], r: f32, s_next: &[u8], terminal: bool) {
         assert_eq!(s.len(), FRAME_LEN);
         assert_eq!(s_next.len(), FRAME_LEN);
         let i = self.per.push();
         if i == self.a.len() {
+            let cap = self.per.capacity();
+            grow_within(&mut self.s, FRAME_LEN, cap * FRAME_LEN);
+            grow_within(&mut self.s_next, FRAME_LEN, cap * FRAME_LEN);
+            grow_within(&mut self.a, 1, cap);
+            grow_within(&mut self.r, 1, cap);
+            grow_within(&mut self.terminal, 1, cap);
             self.s.extend_from_slice(s);
             self.s_next.extend_from_slice(s_next);
             self.a.push(a);
@@ -424,6 +438,25 @@ impl PixelReplay {
     /// Bytes this buffer holds when full.
     pub fn bytes_when_full(capacity: usize) -> usize {
         capacity * (2 * FRAME_LEN + 8 + 4 + 1) + 2 * SumTree::new(capacity).size * 16
+    }
+
+    /// Bytes its arrays hold now, from their allocations.
+    pub fn heap_bytes(&self) -> usize {
+        self.s.capacity()
+            + self.s_next.capacity()
+            + self.a.capacity() * 8
+            + self.r.capacity() * 4
+            + self.terminal.capacity()
+            + self.per.tree.heap_bytes()
+    }
+}
+
+/// Makes room for `add` more elements in `v`, doubling as a Vec would but never allocating
+/// beyond `full` elements (a full buffer holds exactly its capacity).
+fn grow_within<T>(v: &mut Vec<T>, add: usize, full: usize) {
+    if v.len() + add > v.capacity() {
+        let want = (2 * v.capacity()).max(v.len() + add).max(1024).min(full);
+        v.reserve_exact(want.max(v.len() + add) - v.len());
     }
 }
 
@@ -495,6 +528,9 @@ impl LatentReplay {
     }
 
     pub fn push(&mut self, t: LatentTransition) {
+        if self.items.len() < self.per.capacity() {
+            grow_within(&mut self.items, 1, self.per.capacity());
+        }
         let i = self.per.push();
         if i == self.items.len() {
             self.items.push(t);
@@ -508,6 +544,11 @@ impl LatentReplay {
     }
 
     /// Bytes this buffer holds when full.
+    /// Bytes its arrays hold now, from their allocations.
+    pub fn heap_bytes(&self) -> usize {
+        self.items.capacity() * std::mem::size_of::<LatentTransition>() + self.per.tree.heap_bytes()
+    }
+
     pub fn bytes_when_full(capacity: usize) -> usize {
         capacity * std::mem::size_of::<LatentTransition>() + 2 * SumTree::new(capacity).size * 16
     }
@@ -774,6 +815,29 @@ mod tests {
         eprintln!("B_pixel 60K: {bytes} bytes, save {save_s:.2} s, load {load_s:.2} s");
         assert_eq!(c.len(), cap);
         assert!(bytes < (cap * (2 * FRAME_LEN + 16)) as u64 + (1 << 23));
+    }
+
+    /// §V's capacities, filled: B_pixel 60K + B_latent 200K must stay under 2 GiB (issue 5).
+    #[test]
+    fn both_buffers_full_take_under_2_gib() {
+        let mut p = PixelReplay::new(60_000, PerConfig::default());
+        let f = vec![7u8; FRAME_LEN];
+        for _ in 0..60_000 + 10 {
+            p.push(&f, [0.0; 2], 0.0, &f, false);
+        }
+        let mut l = LatentReplay::new(200_000, PerConfig::default());
+        for _ in 0..200_000 + 10 {
+            l.push(LatentTransition::default());
+        }
+        assert_eq!((p.len(), l.len()), (60_000, 200_000));
+        let (pb, lb) = (p.heap_bytes(), l.heap_bytes());
+        eprintln!(
+            "full: B_pixel {pb} bytes, B_latent {lb} bytes, together {} MiB",
+            (pb + lb) >> 20
+        );
+        assert!(pb + lb < 2 << 30, "{pb} + {lb} bytes");
+        assert_eq!(pb, PixelReplay::bytes_when_full(60_000));
+        assert_eq!(lb, LatentReplay::bytes_when_full(200_000));
     }
 
     #[test]
