@@ -1027,3 +1027,54 @@ pub fn pixel_update_flop(b: usize) -> f64 {
     let target = e1 + enc_rest + head;
     2.0 * b as f64 * (fwd + bwd + target)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn learner() -> CpuLearner {
+        CpuLearner::new(
+            CaclaConfig::default(),
+            super::super::burn_learner::initial_networks(3),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn polyak_update_matches_its_formula() {
+        let mut l = learner();
+        for (k, v) in l.nets.net.iter_mut().enumerate() {
+            *v = (k % 7) as f32 * 0.1;
+        }
+        let (before, online) = (l.nets.target.clone(), l.nets.net.clone());
+        l.cfg.tau = 0.1;
+        l.update_target();
+        for ((t, b), o) in l.nets.target.iter().zip(&before).zip(&online) {
+            let want = 0.1 * o + 0.9 * b;
+            assert!((t - want).abs() < 1e-6, "{t} vs {want}");
+        }
+        assert_eq!(l.nets.net, online, "the online network must not move");
+    }
+
+    /// Adam's first step moves every parameter with a gradient by ~lr against its sign
+    /// (m̂/√v̂ = ±1), and a tensor without a step keeps its step count.
+    #[test]
+    fn adam_follows_burns_formula() {
+        let mut a = Adam::new(4, 2);
+        let off = [0, 2, 4];
+        let mut p = vec![1.0f32; 4];
+        let g = [0.5f32, -2.0, 3.0, 0.0];
+        a.step(&mut p, &g, &off, 0..1, 0.01, 1e-8);
+        assert!((p[0] - 0.99).abs() < 1e-6 && (p[1] - 1.01).abs() < 1e-6, "{p:?}");
+        assert_eq!(&p[2..], &[1.0, 1.0], "tensor 1 was not stepped");
+        assert_eq!(a.steps, vec![1, 0]);
+    }
+
+    #[test]
+    fn a_wrong_layout_is_an_error() {
+        let mut n = super::super::burn_learner::initial_networks(1);
+        n.target.pop();
+        let e = CpuLearner::new(CaclaConfig::default(), n).err().unwrap();
+        assert!(e.to_string().contains("target"), "{e}");
+    }
+}
