@@ -110,7 +110,7 @@ enum Cmd {
     /// Reproduce §V: Table I, Fig. 4 and Fig. 5 (3 variants × K seeds, LA at several D_max).
     /// Finished runs are not redone; interrupted ones resume from their checkpoint.
     Reproduce {
-        /// `paper` (10K episodes, 5 seeds), `cpu` (this 2-core machine, ~2 h), `smoke` (a minute).
+        /// `paper` (10K episodes, 5 seeds), `cpu` (this 2-core machine, 2-3 h), `smoke` (a minute).
         #[arg(long, value_enum, default_value = "cpu")]
         preset: lagrasp::reproduce::PresetName,
         /// Seeds per variant (default: the preset's).

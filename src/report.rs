@@ -61,8 +61,41 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
             continue;
         }
         let cfg = TrainConfig::load(&dir.join("config.toml"))?;
-        let returns = read_returns(&dir.join("metrics.csv"))?;
+        let metrics = dir.join("metrics.csv");
+        let returns = read_returns(&metrics)?;
+        anyhow::ensure!(
+            returns.len() == cfg.episodes,
+            "{} has {} episodes, but its run finished with `episodes` = {} in config.toml",
+            metrics.display(),
+            returns.len(),
+            cfg.episodes
+        );
         runs.push(Run { dir, cfg, returns });
+    }
+    // One run per (variant, D_max, seed), and one episode count per (variant, D_max): folders
+    // from several machines merge, they must not double-count or mix protocols.
+    let mut seen: BTreeMap<(String, usize, u64), &Path> = BTreeMap::new();
+    let mut episodes: BTreeMap<(String, usize), (usize, &Path)> = BTreeMap::new();
+    for r in &runs {
+        let (v, d) = (r.cfg.variant.name().to_string(), r.cfg.world_model.d_max);
+        if let Some(other) = seen.insert((v.clone(), d, r.cfg.seed), &r.dir) {
+            anyhow::bail!(
+                "{} and {} are both the {v} run with D_max {d} and seed {}: report each once",
+                other.display(),
+                r.dir.display(),
+                r.cfg.seed
+            );
+        }
+        let (e, first) = *episodes
+            .entry((v.clone(), d))
+            .or_insert((r.cfg.episodes, &r.dir));
+        anyhow::ensure!(
+            e == r.cfg.episodes,
+            "{} ran {} episodes but {} ran {e}: runs of one protocol only",
+            r.dir.display(),
+            r.cfg.episodes,
+            first.display()
+        );
     }
     Ok(runs)
 }
@@ -268,16 +301,26 @@ pub fn curve(label: &str, runs: &[&Run], smoothing: usize) -> Curve {
 }
 
 /// Writes `table1.md`, `fig4.png` and `fig5.png` into `out` from the finished runs under `dirs`.
-/// The D_max of Table I, the smoothing and the convergence window come from `out/preset.toml`
-/// when there is one, else from the paper preset.
+/// The D_max of Table I, the smoothing and the convergence window come from the first
+/// `preset.toml` found in `out`, then in `dirs` (what `reproduce` saved), else from the paper
+/// preset (said on stderr).
 pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
-    let preset_file = out.join("preset.toml");
-    let preset: Preset = if preset_file.exists() {
-        let text = std::fs::read_to_string(&preset_file)
-            .with_context(|| format!("cannot read {}", preset_file.display()))?;
-        toml::from_str(&text).with_context(|| format!("invalid {}", preset_file.display()))?
-    } else {
-        Preset::paper()
+    let found = std::iter::once(out)
+        .chain(dirs.iter().map(PathBuf::as_path))
+        .map(|d| d.join("preset.toml"))
+        .find(|p| p.exists());
+    let preset: Preset = match found {
+        Some(p) => {
+            let text = std::fs::read_to_string(&p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("invalid {}", p.display()))?
+        }
+        None => {
+            eprintln!(
+                "report: no preset.toml in the folders; smoothing and D_max of the paper preset"
+            );
+            Preset::paper()
+        }
     };
     let runs = load_runs(dirs)?;
     anyhow::ensure!(

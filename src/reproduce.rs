@@ -3,8 +3,9 @@
 //! A preset fixes the protocol: episodes per run, seeds, the D_max values of Fig. 5, and any
 //! scaling of the update ratios. Each (variant, D_max, seed) is one ordinary training run in
 //! `DIR/runs/<name>/` (the files `lagrasp train` writes), plus `done.json` when it finished.
-//! Running the command again skips finished runs and resumes interrupted ones from their
-//! checkpoint; `--jobs` runs that many at once. Afterwards [`crate::report`] writes `table1.md`,
+//! Running the command again skips finished runs and resumes interrupted ones from their last
+//! checkpoint (a run stopped before its first checkpoint starts again); `--jobs` runs that many
+//! at once. The scene is not recorded: resume with the same `--scene`. Afterwards [`crate::report`] writes `table1.md`,
 //! `fig4.png` and `fig5.png` from the finished runs.
 
 use std::path::Path;
@@ -222,10 +223,16 @@ pub fn reproduce(
             .with_context(|| format!("cannot read {}", saved.display()))?;
         let old: Preset =
             toml::from_str(&text).with_context(|| format!("invalid {}", saved.display()))?;
+        // Everything but the seed count must match (more seeds extend a reproduction).
+        let same = Preset {
+            seeds: preset.seeds,
+            ..old.clone()
+        } == preset;
         anyhow::ensure!(
-            old.name == preset.name && old.episodes == preset.episodes,
-            "{} holds the {:?} preset ({} episodes); this call asks for {:?} ({} episodes): \
-             use another --out",
+            same,
+            "{} holds runs of another protocol (the {:?} preset, {} episodes, as saved in \
+             preset.toml); this call asks for {:?} ({} episodes) or changed its settings: use \
+             another --out",
             out.display(),
             old.name,
             old.episodes,

@@ -313,5 +313,8 @@ fn gpu_learner_equals_the_cpu_learner() {
         "{p:?}"
     );
     assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
-    assert!(p.net_moved > 1e-3, "nothing trained: {p:?}");
+    assert!(
+        p.net_moved > 1e-3 && p.actor_moved > 1e-4,
+        "nothing trained: {p:?}"
+    );
 }

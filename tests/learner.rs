@@ -21,6 +21,27 @@ fn the_cpu_learner_computes_what_burn_computes() {
     );
 }
 
+/// The portable kernels (no FMA, SSE2) compute the same as burn too.
+#[test]
+fn the_portable_cpu_learner_computes_what_burn_computes() {
+    let p = common::learner_parity_at(
+        LearnerBackend::Burn(burn::tensor::Device::flex()),
+        8,
+        2,
+        Some(lagrasp::agent::conv::Simd::Portable),
+    );
+    eprintln!("cpu (portable) vs burn-flex: {p:?}");
+    assert!(
+        p.phi < 1e-4 && p.td_error < 1e-4 && p.losses < 1e-5,
+        "{p:?}"
+    );
+    assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
+    assert!(
+        p.net_moved > 1e-3 && p.actor_moved > 1e-4,
+        "nothing trained: {p:?}"
+    );
+}
+
 /// Gradient sums run in fixed groups, so the thread count cannot change a bit of the result.
 #[test]
 fn the_cpu_learner_is_bit_identical_on_1_and_2_threads() {

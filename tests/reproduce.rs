@@ -51,7 +51,8 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
         assert_eq!(m.lines().count(), 1 + 4, "{run}: 4 episodes");
     }
 
-    // Again: nothing is redone. With one run's done-marker gone it resumes that run only.
+    // Again: nothing is redone. With one run's done-marker gone it resumes that run only (from
+    // its last checkpoint, which here is at its end; resuming mid-run is tests/train.rs's).
     let again: serde_json::Value = serde_json::from_str(&lagrasp(&[
         "reproduce",
         "--preset",
@@ -81,10 +82,9 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
         table
     );
 
-    // `report` elsewhere, from the runs folder, rebuilds the same table (same preset file).
+    // `report` elsewhere rebuilds the same table (reading the preset saved in the runs' folder).
     let other = dir.join("report");
     std::fs::create_dir_all(&other).unwrap();
-    std::fs::copy(dir.join("preset.toml"), other.join("preset.toml")).unwrap();
     let printed = lagrasp(&["report", d, "--out", other.to_str().unwrap()]);
     assert_eq!(
         std::fs::read_to_string(other.join("table1.md")).unwrap(),

@@ -288,7 +288,7 @@ impl BurnLearner {
         Ok(l)
     }
 
-    /// θ′ ← τθ + (1−τ)θ′ for the target encoder and critic.
+    /// θ′ ← τθ + (1−τ)θ′ for the whole target copy (matched by ParamId: f′, g′ and V′; only f′ and V′ are read).
     pub fn update_target(&mut self) {
         self.target = polyak_update(self.target.clone(), &self.net.valid(), self.cfg.tau);
     }

@@ -1,5 +1,5 @@
 //! The learner of Deep ICAC: the jointly trained autoencoder + critic (Eq. 5) and the CACLA actor
-//! (Eq. 2-4), with a Polyak-averaged target critic.
+//! (Eq. 2-4), with a Polyak-averaged target copy (f′, V′) of the encoder and critic.
 //!
 //! - TD target: y = r + γ V′(s′) (Eq. 2), no bootstrap past a terminal; δ = y − V(s).
 //! - Pixel update (Eq. 5): L = λ_rec·L_rec + λ_critic·L_critic on a minibatch of B_pixel, with
@@ -97,6 +97,13 @@ pub enum LearnerBackend {
 }
 
 impl LearnerBackend {
+    fn kind(&self) -> &'static str {
+        match self {
+            Self::Cpu => "hand-written CPU",
+            Self::Burn(_) => "burn",
+        }
+    }
+
     /// The learner of a compute device: hand-written on the CPU, burn-wgpu on the GPU.
     pub fn for_device(d: &ComputeDevice) -> Result<Self> {
         Ok(match d {
@@ -156,10 +163,7 @@ impl Learner {
                 "the checkpoint holds the {} learner's state, but this device runs the {} learner: \
                  resume with the --device the run was trained on",
                 s.kind(),
-                match b {
-                    LearnerBackend::Cpu => "hand-written CPU",
-                    LearnerBackend::Burn(_) => "burn",
-                }
+                b.kind()
             ),
         })
     }
@@ -228,7 +232,7 @@ impl Learner {
         }
     }
 
-    /// θ′ ← τθ + (1−τ)θ′ for the target encoder and critic.
+    /// θ′ ← τθ + (1−τ)θ′ for the target copy (all of it; only f′ and V′ are read).
     pub fn update_target(&mut self) {
         match self {
             Self::Cpu(l) => l.update_target(),

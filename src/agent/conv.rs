@@ -29,6 +29,8 @@ pub const PLANE: usize = (H + 2) * PW;
 const XW: usize = 32;
 /// Pixels per weight-gradient accumulator (one 16-lane register).
 const GW: usize = 16;
+// The kernels step along rows in blocks of XW and GW pixels, with no remainder loop.
+const _: () = assert!(W.is_multiple_of(XW) && W.is_multiple_of(GW));
 
 /// The vector instructions the CPU learner was compiled for at run time.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -43,18 +45,42 @@ pub enum Simd {
 
 impl Simd {
     /// The best level this CPU has. `LAGRASP_SIMD=avx512|avx2|portable` lowers it (tests, benches).
+    ///
+    /// Results are bit-identical for any thread count at one level, not across levels: the
+    /// portable copy rounds twice where the others fuse, so a run resumed at another level
+    /// continues correctly but not bit for bit.
     pub fn detect() -> Self {
         let best = Self::best();
         match std::env::var("LAGRASP_SIMD").as_deref() {
+            Err(_) | Ok("") | Ok("avx512") => best,
             Ok("portable") => Self::Portable,
             Ok("avx2") if best != Self::Portable => Self::Avx2,
-            _ => best,
+            Ok("avx2") => best,
+            Ok(other) => {
+                eprintln!(
+                    "lagrasp: LAGRASP_SIMD={other} is not one of avx512, avx2, portable; using {}",
+                    best.name()
+                );
+                best
+            }
+        }
+    }
+
+    /// Whether this CPU runs the code compiled for `self` (the dispatch checks it on every call,
+    /// so a `Simd` built by hand cannot run instructions the CPU lacks).
+    #[inline]
+    pub fn supported(self) -> bool {
+        match self {
+            Self::Portable => true,
+            Self::Avx2 => Self::best() != Self::Portable,
+            Self::Avx512 => Self::best() == Self::Avx512,
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     fn best() -> Self {
         if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
             && std::arch::is_x86_feature_detected!("fma")
         {
             Self::Avx512
@@ -103,12 +129,13 @@ macro_rules! per_level {
                 $imp::<true>($($a),*)
             }
             match simd {
-                // SAFETY: `Simd::detect` found these features on this CPU.
+                // SAFETY: `supported` checked (cached feature detection) that this CPU has
+                // the features the copy was compiled with.
                 #[cfg(target_arch = "x86_64")]
-                $crate::agent::conv::Simd::Avx512 => unsafe { avx512($($a),*) },
+                $crate::agent::conv::Simd::Avx512 if simd.supported() => unsafe { avx512($($a),*) },
                 // SAFETY: as above.
                 #[cfg(target_arch = "x86_64")]
-                $crate::agent::conv::Simd::Avx2 => unsafe { avx2($($a),*) },
+                $crate::agent::conv::Simd::Avx2 if simd.supported() => unsafe { avx2($($a),*) },
                 _ => $imp::<false>($($a),*),
             }
         }

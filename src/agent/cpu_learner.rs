@@ -135,7 +135,7 @@ impl Networks {
         ];
         for (what, got, want) in want {
             if got != want {
-                bail!("the {what} have {got} parameters, the networks of Fig. 1 have {want}");
+                bail!("the {what} tensors hold {got} parameters; Fig. 1's layout needs {want}");
             }
         }
         Ok(())
@@ -765,8 +765,18 @@ impl CpuLearner {
 
     pub fn from_state(cfg: CaclaConfig, s: CpuLearnerState) -> Result<Self> {
         let mut l = Self::new(cfg, s.networks)?;
-        if s.net_adam.m.len() != NET_OFF[22] || s.actor_adam.m.len() != ACTOR_OFF[4] {
-            bail!("the checkpoint's optimiser state does not fit the networks");
+        for (what, a, params, tensors) in [
+            ("networks", &s.net_adam, NET_OFF[22], 22),
+            ("actor", &s.actor_adam, ACTOR_OFF[4], 4),
+        ] {
+            if a.m.len() != params || a.v.len() != params || a.steps.len() != tensors {
+                bail!(
+                    "the checkpoint's Adam state of the {what} holds {} / {} moments and {} step                      counts; the {what} need {params} and {tensors}",
+                    a.m.len(),
+                    a.v.len(),
+                    a.steps.len()
+                );
+            }
         }
         l.net_adam = s.net_adam;
         l.actor_adam = s.actor_adam;
@@ -967,7 +977,7 @@ impl CpuLearner {
                 for j in 0..HEAD_HIDDEN {
                     ga[ACTOR_OFF[1] + j] += gh[j];
                     for k in 0..LATENT {
-                        ga[k * HEAD_HIDDEN + j] += b.phi[i][k] * gh[j];
+                        ga[ACTOR_OFF[0] + k * HEAD_HIDDEN + j] += b.phi[i][k] * gh[j];
                     }
                 }
             }
@@ -991,7 +1001,8 @@ impl CpuLearner {
         })
     }
 
-    /// θ′ ← τθ + (1−τ)θ′ for the whole target copy.
+    /// θ′ ← τθ + (1−τ)θ′ for the whole target copy (g′ too, as burn's id-matched update does;
+    /// only f′ and V′ are ever read).
     pub fn update_target(&mut self) {
         let tau = self.cfg.tau;
         for (t, o) in self.nets.target.iter_mut().zip(&self.nets.net) {
@@ -1065,7 +1076,10 @@ mod tests {
         let mut p = vec![1.0f32; 4];
         let g = [0.5f32, -2.0, 3.0, 0.0];
         a.step(&mut p, &g, &off, 0..1, 0.01, 1e-8);
-        assert!((p[0] - 0.99).abs() < 1e-6 && (p[1] - 1.01).abs() < 1e-6, "{p:?}");
+        assert!(
+            (p[0] - 0.99).abs() < 1e-6 && (p[1] - 1.01).abs() < 1e-6,
+            "{p:?}"
+        );
         assert_eq!(&p[2..], &[1.0, 1.0], "tensor 1 was not stepped");
         assert_eq!(a.steps, vec![1, 0]);
     }

@@ -10,8 +10,9 @@
 //!
 //! Pixels enter as u8 `[N, 3, 32, 64]` and are scaled to [0, 1] here (PAPER-NOTES).
 //!
-//! Architecture Invariant: burn lives in `agent::nets` and `agent::cacla` only; the world model
-//! and imagination see the actor as a plain function.
+//! Architecture Invariant: burn's networks and autodiff live in `agent::nets` and
+//! `agent::burn_learner` (`agent::cacla` only names a burn device to pick a learner); the world
+//! model and imagination see the actor as a plain function.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig};

@@ -47,6 +47,16 @@ pub struct Parity {
 /// The hand-written CPU learner and a burn learner on `burn`, from the same seed, through
 /// `rounds` x (pixel update, latent update, target update) on `n` real frames.
 pub fn learner_parity(burn: LearnerBackend, n: usize, rounds: usize) -> Parity {
+    learner_parity_at(burn, n, rounds, None)
+}
+
+/// [`learner_parity`] with the CPU learner's kernels at a given SIMD level.
+pub fn learner_parity_at(
+    burn: LearnerBackend,
+    n: usize,
+    rounds: usize,
+    simd: Option<lagrasp::agent::conv::Simd>,
+) -> Parity {
     let frames = frames(2 * n);
     let (s, s_next) = frames.split_at(frames.len() / 2);
     let a: Vec<[f32; 2]> = (0..n).map(|i| [0.1 * i as f32 - 0.3, 0.5]).collect();
@@ -56,6 +66,9 @@ pub fn learner_parity(burn: LearnerBackend, n: usize, rounds: usize) -> Parity {
     let cfg = CaclaConfig::default();
     let mut cpu = Learner::new(cfg.clone(), &LearnerBackend::Cpu, 21).unwrap();
     let mut other = Learner::new(cfg, &burn, 21).unwrap();
+    if let (Some(level), Learner::Cpu(l)) = (simd, &mut cpu) {
+        l.simd = level;
+    }
     assert_eq!(
         cpu.networks(),
         other.networks(),
