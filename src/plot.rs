@@ -66,6 +66,7 @@ pub fn curves(path: &Path, title: &str, curves: &[Curve]) -> Result<()> {
         chart
             .configure_mesh()
             .x_desc("episode")
+            .x_label_formatter(&|x| format!("{x:.0}"))
             .y_desc("extrinsic return per episode")
             .label_style(("sans-serif", 14))
             .draw()

@@ -294,7 +294,10 @@ pub fn curve(label: &str, runs: &[&Run], smoothing: usize) -> Curve {
         std.push(s);
     }
     Curve {
-        label: format!("{label} ({} seeds)", runs.len()),
+        label: match runs.len() {
+            1 => format!("{label} (1 seed)"),
+            n => format!("{label} ({n} seeds)"),
+        },
         mean,
         std,
     }
