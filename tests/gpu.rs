@@ -308,13 +308,5 @@ fn gpu_learner_equals_the_cpu_learner() {
     let backend = lagrasp::agent::cacla::LearnerBackend::Burn(ctx.burn_device().unwrap());
     let p = common::learner_parity(backend, 4, 2);
     eprintln!("cpu vs burn-wgpu ({}): {p:?}", ctx.info.name);
-    assert!(
-        p.phi < 1e-4 && p.td_error < 1e-4 && p.losses < 1e-5,
-        "{p:?}"
-    );
-    assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
-    assert!(
-        p.net_moved > 1e-3 && p.actor_moved > 1e-4,
-        "nothing trained: {p:?}"
-    );
+    p.assert_agrees();
 }

@@ -10,15 +10,7 @@ use lagrasp::agent::cacla::LearnerBackend;
 fn the_cpu_learner_computes_what_burn_computes() {
     let p = common::learner_parity(LearnerBackend::Burn(burn::tensor::Device::flex()), 12, 3);
     eprintln!("cpu vs burn-flex: {p:?}");
-    assert!(p.phi < 1e-4, "{p:?}");
-    assert!(p.td_error < 1e-4, "{p:?}");
-    assert!(p.losses < 1e-5, "{p:?}");
-    // Three Adam steps move each parameter by up to ~3e-3 (lr 1e-3).
-    assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
-    assert!(
-        p.net_moved > 1e-3 && p.actor_moved > 1e-4,
-        "nothing trained: {p:?}"
-    );
+    p.assert_agrees();
 }
 
 /// The portable kernels (no FMA, SSE2) compute the same as burn too.
@@ -31,15 +23,7 @@ fn the_portable_cpu_learner_computes_what_burn_computes() {
         Some(lagrasp::agent::conv::Simd::Portable),
     );
     eprintln!("cpu (portable) vs burn-flex: {p:?}");
-    assert!(
-        p.phi < 1e-4 && p.td_error < 1e-4 && p.losses < 1e-5,
-        "{p:?}"
-    );
-    assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
-    assert!(
-        p.net_moved > 1e-3 && p.actor_moved > 1e-4,
-        "nothing trained: {p:?}"
-    );
+    p.assert_agrees();
 }
 
 /// Gradient sums run in fixed groups, so the thread count cannot change a bit of the result.

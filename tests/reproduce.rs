@@ -18,6 +18,19 @@ fn lagrasp(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// `lagrasp reproduce --preset smoke --out DIR --json`, its summary.
+fn reproduce_smoke(dir: &str) -> serde_json::Value {
+    serde_json::from_str(&lagrasp(&[
+        "reproduce",
+        "--preset",
+        "smoke",
+        "--out",
+        dir,
+        "--json",
+    ]))
+    .unwrap()
+}
+
 fn png_size(p: &Path) -> (u32, u32) {
     let img = image::open(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     (img.width(), img.height())
@@ -28,15 +41,7 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     let dir = std::env::temp_dir().join(format!("lagrasp-smoke-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let d = dir.to_str().unwrap();
-    let first: serde_json::Value = serde_json::from_str(&lagrasp(&[
-        "reproduce",
-        "--preset",
-        "smoke",
-        "--out",
-        d,
-        "--json",
-    ]))
-    .unwrap();
+    let first = reproduce_smoke(d);
     // 3 variants × 2 seeds + LA at D_max 1 × 2 seeds.
     assert_eq!(first["runs"], 8);
     assert_eq!(first["started"], 8);
@@ -53,26 +58,10 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
 
     // Again: nothing is redone. With one run's done-marker gone it resumes that run only (from
     // its last checkpoint, which here is at its end; resuming mid-run is tests/train.rs's).
-    let again: serde_json::Value = serde_json::from_str(&lagrasp(&[
-        "reproduce",
-        "--preset",
-        "smoke",
-        "--out",
-        d,
-        "--json",
-    ]))
-    .unwrap();
+    let again = reproduce_smoke(d);
     assert_eq!(again["skipped"], 8);
     std::fs::remove_file(dir.join("runs/la-d7-s2/done.json")).unwrap();
-    let resumed: serde_json::Value = serde_json::from_str(&lagrasp(&[
-        "reproduce",
-        "--preset",
-        "smoke",
-        "--out",
-        d,
-        "--json",
-    ]))
-    .unwrap();
+    let resumed = reproduce_smoke(d);
     assert_eq!(
         (resumed["skipped"].clone(), resumed["resumed"].clone()),
         (7.into(), 1.into())

@@ -12,7 +12,7 @@
 //!   regresses toward the taken action only where δ > 0.
 //! - Targets: V′ = (f′, V′) is a copy of the encoder and the critic head, θ′ ← τθ + (1−τ)θ′.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -62,11 +62,7 @@ fn not_done(t: &[bool], device: &Device) -> Tensor<2> {
 }
 
 fn scalar(t: Tensor<1>, what: &str) -> Result<f32> {
-    let v: f32 = t.into_scalar::<f32>();
-    if !v.is_finite() {
-        bail!("the {what} is {v}: training diverged");
-    }
-    Ok(v)
+    super::cacla::finite(t.into_scalar::<f32>(), what)
 }
 
 impl BurnLearner {
@@ -154,13 +150,7 @@ impl BurnLearner {
         let critic_loss = scalar(l_critic.detach().inner(), "critic loss")?;
         let g = GradientsParams::from_module(&mut grads, &self.net);
         self.net = self.net_opt.step(self.cfg.lr_critic, self.net.clone(), g);
-        Ok(UpdateStats {
-            positive: td_error.iter().filter(|&&d| d > 0.0).count(),
-            rec_loss,
-            critic_loss,
-            td_error,
-            actor_loss: 0.0,
-        })
+        Ok(UpdateStats::new(td_error, rec_loss, critic_loss, 0.0))
     }
 
     /// One latent step: the critic head on (φ, r, φ′) and CACLA's actor step where δ > 0.
@@ -205,13 +195,7 @@ impl BurnLearner {
                 .actor_opt
                 .step(self.cfg.lr_actor, self.actor.clone(), g);
         }
-        Ok(UpdateStats {
-            positive: pos.len(),
-            critic_loss,
-            actor_loss,
-            td_error,
-            rec_loss: 0.0,
-        })
+        Ok(UpdateStats::new(td_error, 0.0, critic_loss, actor_loss))
     }
 
     /// Everything the learner knows, as named burnpack blobs: the online networks, the target

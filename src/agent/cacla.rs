@@ -87,6 +87,27 @@ pub struct UpdateStats {
     pub positive: usize,
 }
 
+impl UpdateStats {
+    /// The stats of an update whose TD errors were `td_error` (`positive` counted from them).
+    pub fn new(td_error: Vec<f32>, rec_loss: f32, critic_loss: f32, actor_loss: f32) -> Self {
+        Self {
+            positive: td_error.iter().filter(|&&d| d > 0.0).count(),
+            rec_loss,
+            critic_loss,
+            actor_loss,
+            td_error,
+        }
+    }
+}
+
+/// `v` if it is finite, else the error that stops a diverged run (both learners use it).
+pub(crate) fn finite(v: f32, what: &str) -> Result<f32> {
+    if !v.is_finite() {
+        bail!("the {what} is {v}: training diverged");
+    }
+    Ok(v)
+}
+
 /// Which learner runs the updates.
 #[derive(Clone, Debug)]
 pub enum LearnerBackend {

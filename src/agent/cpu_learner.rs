@@ -2,11 +2,12 @@
 //!
 //! It computes what [`super::burn_learner::BurnLearner`] computes (the same losses, gradients,
 //! Adam and Polyak rules, the same parameter layout and, for a seed, the same initial weights;
-//! `tests/learner.rs` compares the two), about 4x faster on a CPU than burn's `flex` backend:
+//! `tests/learner.rs` compares the two), about 5x faster on a CPU than burn's `flex` backend:
 //!
 //! - the convolutions are [`super::conv`]'s row kernels, compiled for the CPU's [`Simd`] level;
-//! - each sample runs its whole forward and backward pass at once, so its ~0.9 MB of activations
-//!   stay in the core's L2 cache;
+//! - each sample runs its target pass (f′, V′ on s′ for its TD target) and its whole forward and
+//!   backward pass at once, in one reused scratch, so its ~0.9 MB of activations stay in the
+//!   core's L2 cache;
 //! - samples are split into fixed groups of [`GROUP`], each accumulating its own gradients, summed
 //!   in group order: the result does not depend on the number of threads.
 //!
@@ -20,7 +21,7 @@ use anyhow::{bail, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::cacla::{CaclaConfig, LatentBatch, PixelBatch, UpdateStats};
+use super::cacla::{finite, CaclaConfig, LatentBatch, PixelBatch, UpdateStats};
 use super::conv::{self, at, madd, per_level, Simd, Store, H, PLANE, W};
 use super::nets::{ACTIONS, HEAD_HIDDEN, LATENT};
 use crate::render::FRAME_LEN;
@@ -164,7 +165,8 @@ impl Adam {
         }
     }
 
-    /// One step of the tensors `which` (indices into `off`).
+    /// One step of the tensors `which` (indices into `off`); `g` holds their gradients laid out
+    /// from the first one's offset (the whole vector when `which` starts at 0).
     fn step(
         &mut self,
         p: &mut [f32],
@@ -174,6 +176,7 @@ impl Adam {
         lr: f32,
         eps: f32,
     ) {
+        let base = off[which.start];
         for i in which {
             self.steps[i] += 1;
             let t = self.steps[i] as i32;
@@ -181,7 +184,7 @@ impl Adam {
             let factor = bc2 / (1.0 - BETA1.powi(t));
             let e = eps * bc2;
             let r = off[i]..off[i + 1];
-            let (p, g) = (&mut p[r.clone()], &g[r.clone()]);
+            let (p, g) = (&mut p[r.clone()], &g[r.start - base..r.end - base]);
             let (m, v) = (&mut self.m[r.clone()], &mut self.v[r]);
             for k in 0..p.len() {
                 m[k] = m[k] * BETA1 + g[k] * (1.0 - BETA1);
@@ -266,6 +269,7 @@ struct Prepared {
 impl Prepared {
     fn new(net: &[f32]) -> Self {
         let w = |i| ten(net, &NET_OFF, i);
+        let flip = |l: ConvLayer| conv::flip_transpose(w(l.w), l.c_in, l.c_out);
         let efw = w(t::EFW);
         let mut eft = vec![0.0; efw.len()];
         for i in 0..BOT * HW {
@@ -274,14 +278,31 @@ impl Prepared {
             }
         }
         Self {
-            e2t: conv::flip_transpose(w(t::E2W), 16, 8),
-            e3t: conv::flip_transpose(w(t::E3W), 8, BOT),
-            d1t: conv::flip_transpose(w(t::D1W), BOT, 4),
-            d2t: conv::flip_transpose(w(t::D2W), 4, 8),
-            d3t: conv::flip_transpose(w(t::D3W), 8, 16),
-            d4t: conv::flip_transpose(w(t::D4W), 16, 3),
+            e2t: flip(E2),
+            e3t: flip(E3),
+            d1t: flip(D1),
+            d2t: flip(D2),
+            d3t: flip(D3),
+            d4t: flip(D4),
             eft,
         }
+    }
+}
+
+/// y = r + γ (1 − done) V′(φ′) of one row, V′ the critic head of `target`.
+fn td_target(
+    target: &[f32],
+    gamma: f32,
+    phi_next: &[f32; LATENT],
+    r: f32,
+    done: bool,
+    h: &mut [f32; HEAD_HIDDEN],
+) -> f32 {
+    let v = critic_head(target, phi_next, h);
+    if done {
+        r
+    } else {
+        r + gamma * v
     }
 }
 
@@ -292,6 +313,93 @@ struct Coef {
     rec: f32,
     /// ∂(λ_critic·L_critic)/∂V = −critic_coef·w·δ: 2λ_critic / B.
     critic: f32,
+}
+
+/// A conv layer of Fig. 1: its weight tensor (the bias is the next one) and channels.
+#[derive(Clone, Copy)]
+struct ConvLayer {
+    w: usize,
+    c_in: usize,
+    c_out: usize,
+}
+
+const E1: ConvLayer = ConvLayer {
+    w: t::E1W,
+    c_in: 3,
+    c_out: 16,
+};
+const E2: ConvLayer = ConvLayer {
+    w: t::E2W,
+    c_in: 16,
+    c_out: 8,
+};
+const E3: ConvLayer = ConvLayer {
+    w: t::E3W,
+    c_in: 8,
+    c_out: BOT,
+};
+const D1: ConvLayer = ConvLayer {
+    w: t::D1W,
+    c_in: BOT,
+    c_out: 4,
+};
+const D2: ConvLayer = ConvLayer {
+    w: t::D2W,
+    c_in: 4,
+    c_out: 8,
+};
+const D3: ConvLayer = ConvLayer {
+    w: t::D3W,
+    c_in: 8,
+    c_out: 16,
+};
+const D4: ConvLayer = ConvLayer {
+    w: t::D4W,
+    c_in: 16,
+    c_out: 3,
+};
+
+/// out = store(conv(inp) + b) for layer `l` of `net`.
+fn conv_forward(simd: Simd, net: &[f32], l: ConvLayer, inp: &[f32], out: &mut [f32], store: Store) {
+    let (w, b) = (ten(net, &NET_OFF, l.w), ten(net, &NET_OFF, l.w + 1));
+    conv::forward(simd, inp, l.c_in, w, Some(b), out, l.c_out, store);
+}
+
+/// (∂W, ∂b) of layer `wi` (its bias is `wi + 1`) in a gradient vector.
+fn grad_of(g: &mut [f32], wi: usize) -> (&mut [f32], &mut [f32]) {
+    let (lo, hi) = g.split_at_mut(NET_OFF[wi + 1]);
+    (
+        &mut lo[NET_OFF[wi]..],
+        &mut hi[..NET_OFF[wi + 2] - NET_OFF[wi + 1]],
+    )
+}
+
+/// Backward through conv layer `l` from `g_out` (the gradient at its pre-activation output):
+/// ∂W and ∂b from its input `inp` into `grads`, and, with `g_in`, ∂inp through the ReLU that
+/// made `inp` (masked by inp > 0). `wt` is the layer's [`conv::flip_transpose`].
+fn conv_backward(
+    simd: Simd,
+    l: ConvLayer,
+    wt: &[f32],
+    inp: &[f32],
+    g_out: &[f32],
+    grads: &mut [f32],
+    g_in: Option<&mut [f32]>,
+) {
+    let (dw, db) = grad_of(grads, l.w);
+    conv::weight_grad(simd, inp, l.c_in, g_out, l.c_out, dw, db);
+    if let Some(g_in) = g_in {
+        conv::forward(
+            simd,
+            g_out,
+            l.c_out,
+            wt,
+            None,
+            g_in,
+            l.c_in,
+            Store::Mask(inp),
+        );
+    }
 }
 
 /// f(s): u8 frame → φ, leaving h1..h3 in `wk`.
@@ -306,37 +414,9 @@ fn encoder(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
             }
         }
     }
-    let relu = Store::Relu;
-    conv::forward(
-        simd,
-        &wk.x,
-        3,
-        w(t::E1W),
-        Some(w(t::E1B)),
-        &mut wk.h1,
-        16,
-        relu,
-    );
-    conv::forward(
-        simd,
-        &wk.h1,
-        16,
-        w(t::E2W),
-        Some(w(t::E2B)),
-        &mut wk.h2,
-        8,
-        relu,
-    );
-    conv::forward(
-        simd,
-        &wk.h2,
-        8,
-        w(t::E3W),
-        Some(w(t::E3B)),
-        &mut wk.h3,
-        BOT,
-        relu,
-    );
+    conv_forward(simd, net, E1, &wk.x, &mut wk.h1, Store::Relu);
+    conv_forward(simd, net, E2, &wk.h1, &mut wk.h2, Store::Relu);
+    conv_forward(simd, net, E3, &wk.h2, &mut wk.h3, Store::Relu);
     enc_dense(simd, &wk.h3, w(t::EFW), w(t::EFB), &mut wk.phi);
 }
 
@@ -501,6 +581,45 @@ fn critic_head(net: &[f32], phi: &[f32; LATENT], vh: &mut [f32; HEAD_HIDDEN]) ->
     b2[0] + vh.iter().zip(w2).map(|(h, w)| h * w).sum::<f32>()
 }
 
+/// Where the critic head's tensors (V1W..=V2B) start in a network vector, and their length.
+const CRITIC_BASE: usize = NET_OFF[t::V1W];
+const CRITIC_LEN: usize = NET_OFF[t::V2B + 1] - CRITIC_BASE;
+
+/// Backward through V at φ for ∂L/∂V = `gv` (`vh`: the hidden layer [`critic_head`] left):
+/// adds to the head's gradients `gc` (laid out from [`CRITIC_BASE`]) and, with `gphi`, to ∂φ.
+fn critic_head_back(
+    net: &[f32],
+    phi: &[f32; LATENT],
+    vh: &[f32; HEAD_HIDDEN],
+    gv: f32,
+    gc: &mut [f32],
+    gphi: Option<&mut [f32; LATENT]>,
+) {
+    let at = |i: usize| NET_OFF[i] - CRITIC_BASE;
+    let (w1, w2) = (ten(net, &NET_OFF, t::V1W), ten(net, &NET_OFF, t::V2W));
+    let mut gh = [0.0f32; HEAD_HIDDEN];
+    for j in 0..HEAD_HIDDEN {
+        gc[at(t::V2W) + j] += vh[j] * gv;
+        gh[j] = if vh[j] > 0.0 { w2[j] * gv } else { 0.0 };
+        gc[at(t::V1B) + j] += gh[j];
+    }
+    gc[at(t::V2B)] += gv;
+    for k in 0..LATENT {
+        for j in 0..HEAD_HIDDEN {
+            gc[at(t::V1W) + k * HEAD_HIDDEN + j] += phi[k] * gh[j];
+        }
+    }
+    if let Some(gphi) = gphi {
+        for k in 0..LATENT {
+            let mut s = 0.0;
+            for j in 0..HEAD_HIDDEN {
+                s += w1[k * HEAD_HIDDEN + j] * gh[j];
+            }
+            gphi[k] += s;
+        }
+    }
+}
+
 /// h = relu(W·φ + b) for a `[LATENT, HEAD_HIDDEN]` weight.
 fn dense_relu(w: &[f32], b: &[f32], phi: &[f32; LATENT], h: &mut [f32; HEAD_HIDDEN]) {
     h.copy_from_slice(b);
@@ -544,50 +663,13 @@ fn pixel_sample(
     g: &mut [f32],
 ) -> (f32, f32) {
     let w = |i| ten(net, &NET_OFF, i);
-    let (relu, lin) = (Store::Relu, Store::Linear);
     // ---- forward: f, g, V
     encoder(simd, net, frame, &mut wk.e);
     dec_dense(simd, &wk.e.phi, w(t::DFW), w(t::DFB), &mut wk.d0);
-    conv::forward(
-        simd,
-        &wk.d0,
-        BOT,
-        w(t::D1W),
-        Some(w(t::D1B)),
-        &mut wk.d1,
-        4,
-        relu,
-    );
-    conv::forward(
-        simd,
-        &wk.d1,
-        4,
-        w(t::D2W),
-        Some(w(t::D2B)),
-        &mut wk.d2,
-        8,
-        relu,
-    );
-    conv::forward(
-        simd,
-        &wk.d2,
-        8,
-        w(t::D3W),
-        Some(w(t::D3B)),
-        &mut wk.d3,
-        16,
-        relu,
-    );
-    conv::forward(
-        simd,
-        &wk.d3,
-        16,
-        w(t::D4W),
-        Some(w(t::D4B)),
-        &mut wk.rec,
-        3,
-        lin,
-    );
+    conv_forward(simd, net, D1, &wk.d0, &mut wk.d1, Store::Relu);
+    conv_forward(simd, net, D2, &wk.d1, &mut wk.d2, Store::Relu);
+    conv_forward(simd, net, D3, &wk.d2, &mut wk.d3, Store::Relu);
+    conv_forward(simd, net, D4, &wk.d3, &mut wk.rec, Store::Linear);
     let v = critic_head(net, &wk.e.phi, &mut wk.vh);
     let delta = y_td - v;
 
@@ -606,90 +688,19 @@ fn pixel_sample(
         }
     }
 
-    // (∂W, ∂b) of conv or dense layer `wi` (its bias is `wi + 1`) in the gradient vector.
-    macro_rules! grad {
-        ($wi:expr) => {{
-            let (lo, hi) = g.split_at_mut(NET_OFF[$wi + 1]);
-            (
-                &mut lo[NET_OFF[$wi]..],
-                &mut hi[..NET_OFF[$wi + 2] - NET_OFF[$wi + 1]],
-            )
-        }};
-    }
     // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4), dense 16→8192.
-    let (dw, db) = grad!(t::D4W);
-    conv::weight_grad(simd, &wk.d3, 16, &wk.ga, 3, dw, db);
-    conv::forward(
-        simd,
-        &wk.ga,
-        3,
-        &prep.d4t,
-        None,
-        &mut wk.gb,
-        16,
-        Store::Mask(&wk.d3),
-    );
-    let (dw, db) = grad!(t::D3W);
-    conv::weight_grad(simd, &wk.d2, 8, &wk.gb, 16, dw, db);
-    conv::forward(
-        simd,
-        &wk.gb,
-        16,
-        &prep.d3t,
-        None,
-        &mut wk.ga,
-        8,
-        Store::Mask(&wk.d2),
-    );
-    let (dw, db) = grad!(t::D2W);
-    conv::weight_grad(simd, &wk.d1, 4, &wk.ga, 8, dw, db);
-    conv::forward(
-        simd,
-        &wk.ga,
-        8,
-        &prep.d2t,
-        None,
-        &mut wk.gb,
-        4,
-        Store::Mask(&wk.d1),
-    );
-    let (dw, db) = grad!(t::D1W);
-    conv::weight_grad(simd, &wk.d0, BOT, &wk.gb, 4, dw, db);
-    conv::forward(
-        simd,
-        &wk.gb,
-        4,
-        &prep.d1t,
-        None,
-        &mut wk.ga,
-        BOT,
-        Store::Mask(&wk.d0),
-    );
+    conv_backward(simd, D4, &prep.d4t, &wk.d3, &wk.ga, g, Some(&mut wk.gb));
+    conv_backward(simd, D3, &prep.d3t, &wk.d2, &wk.gb, g, Some(&mut wk.ga));
+    conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
+    conv_backward(simd, D1, &prep.d1t, &wk.d0, &wk.gb, g, Some(&mut wk.ga));
     let mut gphi = [0.0f32; LATENT];
-    let (dw, db) = grad!(t::DFW);
+    let (dw, db) = grad_of(g, t::DFW);
     dec_dense_back(simd, &wk.e.phi, w(t::DFW), &wk.ga, dw, db, &mut gphi);
 
     // ---- backward through V: ∂V = −coef·w·δ.
     let gv = -coef.critic * weight * delta;
-    {
-        let w1 = w(t::V1W);
-        let w2 = w(t::V2W);
-        let mut gh = [0.0f32; HEAD_HIDDEN];
-        for j in 0..HEAD_HIDDEN {
-            g[NET_OFF[t::V2W] + j] += wk.vh[j] * gv;
-            gh[j] = if wk.vh[j] > 0.0 { w2[j] * gv } else { 0.0 };
-            g[NET_OFF[t::V1B] + j] += gh[j];
-        }
-        g[NET_OFF[t::V2B]] += gv;
-        for k in 0..LATENT {
-            let mut s = 0.0;
-            for j in 0..HEAD_HIDDEN {
-                g[NET_OFF[t::V1W] + k * HEAD_HIDDEN + j] += wk.e.phi[k] * gh[j];
-                s += w1[k * HEAD_HIDDEN + j] * gh[j];
-            }
-            gphi[k] += s;
-        }
-    }
+    let gc = &mut g[CRITIC_BASE..CRITIC_BASE + CRITIC_LEN];
+    critic_head_back(net, &wk.e.phi, &wk.vh, gv, gc, Some(&mut gphi));
 
     // ---- backward through f: φ = relu(dense), then e3 (8→4), e2 (16→8), e1 (3→16).
     for (gk, &pk) in gphi.iter_mut().zip(&wk.e.phi) {
@@ -697,34 +708,11 @@ fn pixel_sample(
             *gk = 0.0;
         }
     }
-    let (dw, db) = grad!(t::EFW);
+    let (dw, db) = grad_of(g, t::EFW);
     enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, dw, db, &mut wk.gb);
-    let (dw, db) = grad!(t::E3W);
-    conv::weight_grad(simd, &wk.e.h2, 8, &wk.gb, BOT, dw, db);
-    conv::forward(
-        simd,
-        &wk.gb,
-        BOT,
-        &prep.e3t,
-        None,
-        &mut wk.ga,
-        8,
-        Store::Mask(&wk.e.h2),
-    );
-    let (dw, db) = grad!(t::E2W);
-    conv::weight_grad(simd, &wk.e.h1, 16, &wk.ga, 8, dw, db);
-    conv::forward(
-        simd,
-        &wk.ga,
-        8,
-        &prep.e2t,
-        None,
-        &mut wk.gb,
-        16,
-        Store::Mask(&wk.e.h1),
-    );
-    let (dw, db) = grad!(t::E1W);
-    conv::weight_grad(simd, &wk.e.x, 3, &wk.gb, 16, dw, db);
+    conv_backward(simd, E3, &prep.e3t, &wk.e.h2, &wk.gb, g, Some(&mut wk.ga));
+    conv_backward(simd, E2, &prep.e2t, &wk.e.h1, &wk.ga, g, Some(&mut wk.gb));
+    conv_backward(simd, E1, &[], &wk.e.x, &wk.gb, g, None);
     (delta, sq)
 }
 
@@ -783,27 +771,22 @@ impl CpuLearner {
         Ok(l)
     }
 
-    /// f(s) of `params` (online or target) for u8 frames `[N, 3, 32, 64]`.
-    fn encode_with(&self, params: &[f32], frames: &[u8]) -> Vec<[f32; LATENT]> {
-        let simd = self.simd;
+    /// φ = f(s) for u8 frames `[N, 3, 32, 64]`.
+    pub fn encode(&self, frames: &[u8]) -> Vec<[f32; LATENT]> {
+        let (simd, net) = (self.simd, &self.nets.net);
         let chunks: Vec<Vec<[f32; LATENT]>> = frames
             .par_chunks(FRAME_LEN * ENCODE_CHUNK)
             .map(|c| {
                 let mut wk = EncWork::new();
                 c.chunks_exact(FRAME_LEN)
                     .map(|f| {
-                        encoder(simd, params, f, &mut wk);
+                        encoder(simd, net, f, &mut wk);
                         wk.phi
                     })
                     .collect()
             })
             .collect();
         chunks.concat()
-    }
-
-    /// φ = f(s) for u8 frames `[N, 3, 32, 64]`.
-    pub fn encode(&self, frames: &[u8]) -> Vec<[f32; LATENT]> {
-        self.encode_with(&self.nets.net, frames)
     }
 
     /// The actor's mean action Ac(φ).
@@ -825,17 +808,9 @@ impl CpuLearner {
     /// y = r + γ (1 − terminal) V′(φ′), from the target critic.
     fn td_targets(&self, phi_next: &[[f32; LATENT]], r: &[f32], terminal: &[bool]) -> Vec<f32> {
         let mut h = [0.0; HEAD_HIDDEN];
-        phi_next
-            .iter()
-            .zip(r.iter().zip(terminal))
-            .map(|(p, (&r, &done))| {
-                let v = critic_head(&self.nets.target, p, &mut h);
-                if done {
-                    r
-                } else {
-                    r + self.cfg.gamma * v
-                }
-            })
+        let (target, gamma) = (&self.nets.target, self.cfg.gamma);
+        (0..r.len())
+            .map(|i| td_target(target, gamma, &phi_next[i], r[i], terminal[i], &mut h))
             .collect()
     }
 
@@ -843,8 +818,6 @@ impl CpuLearner {
     pub fn pixel_update(&mut self, b: &PixelBatch) -> Result<UpdateStats> {
         let n = b.r.len();
         assert_eq!(b.s.len(), n * FRAME_LEN);
-        let phi_next = self.encode_with(&self.nets.target, b.s_next);
-        let y = self.td_targets(&phi_next, b.r, b.terminal);
         let prep = Prepared::new(&self.nets.net);
         let coef = Coef {
             rec: 2.0 * self.cfg.lambda_rec / (n * FRAME_LEN) as f32,
@@ -855,7 +828,8 @@ impl CpuLearner {
             self.works.push(Work::new());
             self.group_grads.push(vec![0.0; NET_OFF[22]]);
         }
-        let (simd, net) = (self.simd, &self.nets.net);
+        let (simd, net, target, gamma) =
+            (self.simd, &self.nets.net, &self.nets.target, self.cfg.gamma);
         let per_group: Vec<(Vec<f32>, f32)> = self.works[..groups]
             .par_iter_mut()
             .zip(self.group_grads[..groups].par_iter_mut())
@@ -866,8 +840,13 @@ impl CpuLearner {
                 let mut deltas = Vec::with_capacity(rows.len());
                 let mut sq = 0.0f32;
                 for i in rows {
+                    // The TD target from the target networks (f′, V′) on s′, in the same scratch.
+                    let f_next = &b.s_next[i * FRAME_LEN..(i + 1) * FRAME_LEN];
+                    encoder(simd, target, f_next, &mut wk.e);
+                    let (phi_next, r, done) = (wk.e.phi, b.r[i], b.terminal[i]);
+                    let yi = td_target(target, gamma, &phi_next, r, done, &mut wk.vh);
                     let f = &b.s[i * FRAME_LEN..(i + 1) * FRAME_LEN];
-                    let (yi, wi) = (y[i], b.weight[i]);
+                    let wi = b.weight[i];
                     let (d, s) = pixel_sample(simd, net, &prep, f, yi, wi, coef, wk, g);
                     deltas.push(d);
                     sq += s;
@@ -901,42 +880,32 @@ impl CpuLearner {
             self.cfg.lr_critic as f32,
             self.cfg.adam_eps,
         );
-        Ok(UpdateStats {
-            positive: td_error.iter().filter(|&&d| d > 0.0).count(),
-            rec_loss,
-            critic_loss,
-            td_error,
-            actor_loss: 0.0,
-        })
+        Ok(UpdateStats::new(td_error, rec_loss, critic_loss, 0.0))
     }
 
     /// One latent step: the critic head on (φ, r, φ′) and CACLA's actor step where δ > 0.
     pub fn latent_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
         let n = b.r.len();
         let y = self.td_targets(b.phi_next, b.r, b.terminal);
-        let mut g = vec![0.0f32; NET_OFF[22]];
+        // Gradients of the critic head only (laid out from CRITIC_BASE).
+        let mut g = [0.0f32; CRITIC_LEN];
         let mut h = [0.0; HEAD_HIDDEN];
         // The latent critic loss is mean(w·δ²) alone (no λ: Eq. 5 weighs the pixel update).
         let coef = 2.0 / n as f32;
         let mut td_error = Vec::with_capacity(n);
-        {
-            let net = &self.nets.net;
-            let w2 = ten(net, &NET_OFF, t::V2W);
-            for (i, &yi) in y.iter().enumerate() {
-                let v = critic_head(net, &b.phi[i], &mut h);
-                let delta = yi - v;
-                td_error.push(delta);
-                let gv = -coef * b.weight[i] * delta;
-                for j in 0..HEAD_HIDDEN {
-                    g[NET_OFF[t::V2W] + j] += h[j] * gv;
-                    let gh = if h[j] > 0.0 { w2[j] * gv } else { 0.0 };
-                    g[NET_OFF[t::V1B] + j] += gh;
-                    for k in 0..LATENT {
-                        g[NET_OFF[t::V1W] + k * HEAD_HIDDEN + j] += b.phi[i][k] * gh;
-                    }
-                }
-                g[NET_OFF[t::V2B]] += gv;
-            }
+        let net = &self.nets.net;
+        for (i, &yi) in y.iter().enumerate() {
+            let v = critic_head(net, &b.phi[i], &mut h);
+            let delta = yi - v;
+            td_error.push(delta);
+            critic_head_back(
+                net,
+                &b.phi[i],
+                &h,
+                -coef * b.weight[i] * delta,
+                &mut g,
+                None,
+            );
         }
         let critic_loss = weighted_mse(&td_error, b.weight);
         finite(critic_loss, "latent critic loss")?;
@@ -992,13 +961,7 @@ impl CpuLearner {
                 self.cfg.adam_eps,
             );
         }
-        Ok(UpdateStats {
-            positive: pos.len(),
-            critic_loss,
-            actor_loss,
-            td_error,
-            rec_loss: 0.0,
-        })
+        Ok(UpdateStats::new(td_error, 0.0, critic_loss, actor_loss))
     }
 
     /// θ′ ← τθ + (1−τ)θ′ for the whole target copy (g′ too, as burn's id-matched update does;
@@ -1014,13 +977,6 @@ impl CpuLearner {
 fn weighted_mse(delta: &[f32], w: &[f32]) -> f32 {
     let s: f64 = delta.iter().zip(w).map(|(d, w)| (w * d * d) as f64).sum();
     (s / delta.len().max(1) as f64) as f32
-}
-
-fn finite(v: f32, what: &str) -> Result<()> {
-    if !v.is_finite() {
-        bail!("the {what} is {v}: training diverged");
-    }
-    Ok(())
 }
 
 /// Floating-point operations of one pixel update at batch `b` (2 per multiply-add): the target

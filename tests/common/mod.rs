@@ -44,6 +44,24 @@ pub struct Parity {
     pub net_moved: f32,
 }
 
+impl Parity {
+    /// The two learners agree to float rounding, and the comparison was not vacuous (both
+    /// networks and the actor trained).
+    pub fn assert_agrees(&self) {
+        let p = self;
+        assert!(
+            p.phi < 1e-4 && p.td_error < 1e-4 && p.losses < 1e-5,
+            "{p:?}"
+        );
+        // Three Adam steps move each parameter by up to ~3e-3 (lr 1e-3).
+        assert!(p.net < 1e-5 && p.actor < 1e-6 && p.target < 1e-6, "{p:?}");
+        assert!(
+            p.net_moved > 1e-3 && p.actor_moved > 1e-4,
+            "nothing trained: {p:?}"
+        );
+    }
+}
+
 /// The hand-written CPU learner and a burn learner on `burn`, from the same seed, through
 /// `rounds` x (pixel update, latent update, target update) on `n` real frames.
 pub fn learner_parity(burn: LearnerBackend, n: usize, rounds: usize) -> Parity {
