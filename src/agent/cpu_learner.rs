@@ -323,41 +323,17 @@ struct ConvLayer {
     c_out: usize,
 }
 
-const E1: ConvLayer = ConvLayer {
-    w: t::E1W,
-    c_in: 3,
-    c_out: 16,
-};
-const E2: ConvLayer = ConvLayer {
-    w: t::E2W,
-    c_in: 16,
-    c_out: 8,
-};
-const E3: ConvLayer = ConvLayer {
-    w: t::E3W,
-    c_in: 8,
-    c_out: BOT,
-};
-const D1: ConvLayer = ConvLayer {
-    w: t::D1W,
-    c_in: BOT,
-    c_out: 4,
-};
-const D2: ConvLayer = ConvLayer {
-    w: t::D2W,
-    c_in: 4,
-    c_out: 8,
-};
-const D3: ConvLayer = ConvLayer {
-    w: t::D3W,
-    c_in: 8,
-    c_out: 16,
-};
-const D4: ConvLayer = ConvLayer {
-    w: t::D4W,
-    c_in: 16,
-    c_out: 3,
-};
+const fn layer(w: usize, c_in: usize, c_out: usize) -> ConvLayer {
+    ConvLayer { w, c_in, c_out }
+}
+
+const E1: ConvLayer = layer(t::E1W, 3, 16);
+const E2: ConvLayer = layer(t::E2W, 16, 8);
+const E3: ConvLayer = layer(t::E3W, 8, BOT);
+const D1: ConvLayer = layer(t::D1W, BOT, 4);
+const D2: ConvLayer = layer(t::D2W, 4, 8);
+const D3: ConvLayer = layer(t::D3W, 8, 16);
+const D4: ConvLayer = layer(t::D4W, 16, 3);
 
 /// out = store(conv(inp) + b) for layer `l` of `net`.
 fn conv_forward(simd: Simd, net: &[f32], l: ConvLayer, inp: &[f32], out: &mut [f32], store: Store) {
@@ -983,12 +959,12 @@ fn weighted_mse(delta: &[f32], w: &[f32]) -> f32 {
 /// encoder on s′, the forward pass of f, g and V, the weight gradients of every layer and the
 /// input gradients of every layer but the first.
 pub fn pixel_update_flop(b: usize) -> f64 {
-    let conv = |ci: usize, co: usize| (HW * 9 * ci * co) as f64;
+    let conv = |l: ConvLayer| (HW * 9 * l.c_in * l.c_out) as f64;
     let dense = (BOT * HW * LATENT) as f64;
     let head = (LATENT * HEAD_HIDDEN + HEAD_HIDDEN) as f64;
-    let e1 = conv(3, 16);
-    let enc_rest = conv(16, 8) + conv(8, BOT) + dense;
-    let dec = dense + conv(BOT, 4) + conv(4, 8) + conv(8, 16) + conv(16, 3);
+    let e1 = conv(E1);
+    let enc_rest = conv(E2) + conv(E3) + dense;
+    let dec = dense + conv(D1) + conv(D2) + conv(D3) + conv(D4);
     let fwd = e1 + enc_rest + dec + head;
     let bwd = 2.0 * fwd - e1;
     let target = e1 + enc_rest + head;
