@@ -119,11 +119,13 @@ enum Cmd {
         /// Runs at once (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
+        /// Scene file (TOML); the preset's embedded scene (scenes/nico_grasp_author.toml) when
+        /// absent. Saved as DIR/scene.toml.
         #[arg(long)]
         scene: Option<PathBuf>,
         #[command(flatten)]
         device: DeviceArgs,
-        /// Output folder: runs/, preset.toml, table1.md, fig4.png, fig5.png.
+        /// Output folder: runs/, preset.toml, scene.toml, table1.md, fig4.png, fig5.png.
         #[arg(long, default_value = "runs/reproduce")]
         out: PathBuf,
         /// Print the summary as one JSON object.
@@ -280,10 +282,13 @@ fn main() -> Result<()> {
             out,
             json,
         } => {
-            let scene = SceneSpec::load_or_default(scene.as_deref())?;
             let dev = device.resolve()?;
             let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
             let preset = lagrasp::reproduce::Preset::get(preset);
+            let scene = match scene {
+                Some(p) => SceneSpec::load(&p)?,
+                None => SceneSpec::embedded(&preset.scene)?,
+            };
             eprintln!(
                 "reproduce: preset {:?}, {} runs of {} episodes, {jobs} at once, device {}, out {}",
                 preset.name,

@@ -5,8 +5,10 @@
 //! `DIR/runs/<name>/` (the files `lagrasp train` writes), plus `done.json` when it finished.
 //! Running the command again skips finished runs and resumes interrupted ones from their last
 //! checkpoint (a run stopped before its first checkpoint starts again); `--jobs` runs that many
-//! at once. The scene is not recorded: resume with the same `--scene`. Afterwards [`crate::report`] writes `table1.md`,
-//! `fig4.png` and `fig5.png` from the finished runs.
+//! at once. The preset names its scene (the reproduction's is `scenes/nico_grasp_author.toml`,
+//! embedded), which `--scene FILE` may replace; the scene is saved as `DIR/scene.toml`, and a
+//! later call on the same folder with another scene is refused. Afterwards [`crate::report`]
+//! writes `table1.md`, `fig4.png` and `fig5.png` from the finished runs.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -52,10 +54,21 @@ pub struct Preset {
     pub smoothing: usize,
     /// Episodes at the end over which convergence is measured (Table I: 100).
     pub convergence_window: usize,
+    /// The embedded scene the runs use unless `--scene` names a file ([`SceneSpec::embedded`]).
+    /// Folders written before this field existed ran the default scene.
+    #[serde(default = "default_scene_name")]
+    pub scene: String,
     /// The training config every run starts from (variant, D_max, seed and episodes are set
     /// per run).
     pub base: TrainConfig,
 }
+
+fn default_scene_name() -> String {
+    "nico_grasp".into()
+}
+
+/// The reproduction's scene: the author code's 60° shoulder workspace (PAPER-NOTES).
+const REPRODUCTION_SCENE: &str = "nico_grasp_author";
 
 impl Preset {
     pub fn get(name: PresetName) -> Self {
@@ -77,26 +90,43 @@ impl Preset {
             fig5_d_max: vec![1, 2, 7, 10],
             smoothing: 250,
             convergence_window: 100,
+            scene: REPRODUCTION_SCENE.into(),
             base: TrainConfig::default(),
         }
     }
 
-    /// This 2-core machine in 2-3 hours with `--jobs 2`: 3 seeds, 500 episodes per run (18 runs,
-    /// ≤ 450K environment steps), and one encoder/decoder/critic update per 4 real transitions
-    /// instead of 1 (the one expensive update: ~53 ms at batch 64). The latent actor/critic (15
-    /// per transition) and local-model ratios are the paper's. Smoothing scales with the
-    /// episodes (250 × 500 / 10K ≈ 12).
+    /// This 2-core machine in about 2 hours with `--jobs 2`: 3 seeds, 800 episodes per run (18
+    /// runs, 8% of the paper's 10K), and three deviations from the paper's settings:
+    /// - both replay buffers scaled with the episodes (×0.08: B_pixel 4.8K, B_latent 16K), so a
+    ///   buffer holds the same share of a run as in the paper. At full size neither would ever
+    ///   evict here, and the critic and actor would keep training on the latents of the first,
+    ///   untrained encoder (the latents in B_latent are never re-encoded: PAPER-NOTES);
+    /// - one encoder/decoder/critic update per 4 real transitions instead of 1 (the one
+    ///   expensive update: ~51 ms at batch 64); the latent actor/critic (15 per transition) and
+    ///   local-model ratios are the paper's;
+    /// - r = r_ext + 0.1·r_int instead of r_ext + r_int (Algorithm 2, line 14). Eq. 7 and 8 make
+    ///   r_int ≥ 0, and scaled to [0, 1] it stays at 0.2-0.6 per step for the whole run (measured:
+    ///   docs/RESULTS.md), so it acts as a living bonus: with γ = 0.99 and the 50-step limit
+    ///   bootstrapped, staying clear of the glass is worth ≈ r_int / (1 − γ) ≈ 40, four times a
+    ///   grasp (+10, terminal), and both a grasp and a topple end that stream. At weight 0.1 it is
+    ///   worth ≈ 4: a grasp pays, a topple costs, and r_int still ranks the states to explore.
+    ///
+    /// Smoothing scales with the episodes (250 × 800 / 10K = 20).
     pub fn cpu() -> Self {
         Self {
             name: PresetName::Cpu,
-            episodes: 500,
+            episodes: 800,
             seeds: 3,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
-            smoothing: 12,
+            smoothing: 20,
             convergence_window: 100,
+            scene: REPRODUCTION_SCENE.into(),
             base: TrainConfig {
+                pixel_buffer: 4_800,
+                latent_buffer: 16_000,
                 ae_updates_per_transition: 0.25,
+                intrinsic_weight: 0.1,
                 ..TrainConfig::default()
             },
         }
@@ -124,32 +154,39 @@ impl Preset {
             fig5_d_max: vec![1, 7],
             smoothing: 2,
             convergence_window: 2,
+            scene: REPRODUCTION_SCENE.into(),
             base,
         }
     }
 
-    /// Every run of the protocol, seed by seed (so a partial reproduction has every variant):
-    /// Table I's three variants at `d_max`, then Fig. 5's other D_max values for LA.
+    /// Every run of the protocol: Table I's three variants at `d_max` for every seed, seed by
+    /// seed, then Fig. 5's other D_max values for LA. A reproduction stopped part way has whole
+    /// seeds of Table I first.
     pub fn runs(&self) -> Vec<RunSpec> {
-        let mut specs = Vec::new();
-        for seed in 1..=self.seeds as u64 {
-            let mut add = |variant, d_max| {
-                specs.push(RunSpec {
-                    variant,
+        let seeds = 1..=self.seeds as u64;
+        let table1 = seeds.clone().flat_map(|seed| {
+            [
+                ImaginationKind::None,
+                ImaginationKind::Static,
+                ImaginationKind::La,
+            ]
+            .map(|variant| RunSpec {
+                variant,
+                d_max: self.d_max,
+                seed,
+            })
+        });
+        let fig5 = seeds.flat_map(|seed| {
+            self.fig5_d_max
+                .iter()
+                .filter(|&&d| d != self.d_max)
+                .map(move |&d_max| RunSpec {
+                    variant: ImaginationKind::La,
                     d_max,
                     seed,
                 })
-            };
-            add(ImaginationKind::None, self.d_max);
-            add(ImaginationKind::Static, self.d_max);
-            add(ImaginationKind::La, self.d_max);
-            for &d in &self.fig5_d_max {
-                if d != self.d_max {
-                    add(ImaginationKind::La, d);
-                }
-            }
-        }
-        specs
+        });
+        table1.chain(fig5).collect()
     }
 
     /// The config of one run.
@@ -202,8 +239,8 @@ pub struct ReproduceSummary {
 }
 
 /// Runs (or finishes) every run of `preset` under `out`, `opts.jobs` at a time, then writes the
-/// report. The preset is saved as `out/preset.toml`; a later call on the same `out` must name the
-/// same preset.
+/// report. The preset and the scene are saved as `out/preset.toml` and `out/scene.toml`; a later
+/// call on the same `out` must name the same preset (more seeds excepted) and scene.
 pub fn reproduce(
     mut preset: Preset,
     scene: &SceneSpec,
@@ -240,7 +277,19 @@ pub fn reproduce(
             preset.episodes
         );
     }
+    let saved_scene = out.join("scene.toml");
+    if saved_scene.exists() {
+        let old = SceneSpec::load(&saved_scene)?;
+        anyhow::ensure!(
+            &old == scene,
+            "{} holds runs of another scene (saved in {}); pass that file as --scene, or use \
+             another --out",
+            out.display(),
+            saved_scene.display()
+        );
+    }
     crate::checkpoint::write_atomic(&saved, toml::to_string(&preset)?.as_bytes())?;
+    crate::checkpoint::write_atomic(&saved_scene, toml::to_string(scene)?.as_bytes())?;
 
     let t0 = std::time::Instant::now();
     let specs = preset.runs();
@@ -355,7 +404,10 @@ mod tests {
         let c = p.config(&runs[29]);
         assert_eq!((c.episodes, c.world_model.d_max, c.seed), (10_000, 10, 5));
         assert_eq!(runs[1].name(), "static-d7-s1");
-        assert_eq!(runs[6].name(), "none-d7-s2");
+        // Whole seeds of Table I first, then Fig. 5's runs.
+        assert_eq!(runs[3].name(), "none-d7-s2");
+        assert_eq!(runs[14].name(), "la-d7-s5");
+        assert_eq!(runs[15].name(), "la-d1-s1");
         for p in [Preset::paper(), Preset::cpu(), Preset::smoke()] {
             for r in p.runs() {
                 p.config(&r).validate().unwrap();

@@ -14,6 +14,16 @@ pub const DEFAULT_SCENE_TOML: &str = include_str!("../scenes/nico_grasp.toml");
 /// The name the embedded scene reports in errors and logs.
 pub const DEFAULT_SCENE_NAME: &str = "scenes/nico_grasp.toml (embedded)";
 
+/// The scenes built into the binary, by name: the default, and the reproduction's (the default
+/// with the author code's 60° shoulder workspace; see the file's header).
+pub const EMBEDDED_SCENES: [(&str, &str); 2] = [
+    ("nico_grasp", DEFAULT_SCENE_TOML),
+    (
+        "nico_grasp_author",
+        include_str!("../scenes/nico_grasp_author.toml"),
+    ),
+];
+
 /// A whole scene: task rules, physics settings, bodies, camera and light.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -197,6 +207,18 @@ impl SceneSpec {
             Some(p) => Self::load(p),
             None => Ok(Self::default_scene()),
         }
+    }
+
+    /// One of [`EMBEDDED_SCENES`] by name (`nico_grasp`, `nico_grasp_author`).
+    pub fn embedded(name: &str) -> Result<Self> {
+        let Some((_, text)) = EMBEDDED_SCENES.iter().find(|(n, _)| *n == name) else {
+            let names: Vec<&str> = EMBEDDED_SCENES.iter().map(|(n, _)| *n).collect();
+            bail!(
+                "unknown embedded scene `{name}`: expected one of {}",
+                names.join(", ")
+            );
+        };
+        Self::from_toml_str(text, &format!("scenes/{name}.toml (embedded)"))
     }
 
     /// Parses and validates scene TOML; `origin` names the file in errors.
@@ -390,5 +412,19 @@ mod tests {
         assert!(err.contains("x.toml"), "{err}");
         assert!(err.contains("glass.radius"), "{err}");
         assert!(err.contains("[0.005, 0.2]"), "{err}");
+    }
+
+    #[test]
+    fn the_author_scene_differs_from_the_default_only_in_the_workspace() {
+        let d = SceneSpec::default_scene();
+        let mut a = SceneSpec::embedded("nico_grasp_author").unwrap();
+        assert_ne!(a, d);
+        assert!(a.arm.limits_deg[1] - a.arm.limits_deg[0] <= 60.0);
+        a.arm.limits_deg = d.arm.limits_deg;
+        a.arm.start_deg = d.arm.start_deg;
+        a.glass.spawn_deg = d.glass.spawn_deg;
+        assert_eq!(a, d);
+        let e = SceneSpec::embedded("nico").unwrap_err().to_string();
+        assert!(e.contains("nico_grasp_author"), "{e}");
     }
 }

@@ -1,5 +1,6 @@
 //! `lagrasp reproduce --preset smoke` end to end: the runs, the table and both figures; a second
-//! call redoes nothing; an interrupted run resumes; `report` rebuilds the same table.
+//! call redoes nothing; an interrupted run resumes; the scene is kept with the runs; `report`
+//! rebuilds the same table.
 
 use std::path::Path;
 use std::process::Command;
@@ -69,6 +70,31 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     assert_eq!(
         std::fs::read_to_string(dir.join("table1.md")).unwrap(),
         table
+    );
+
+    // The runs' scene (the preset's: the author code's workspace) is saved beside them, and
+    // another scene on the same folder is refused, naming the saved file.
+    let saved = std::fs::read_to_string(dir.join("scene.toml")).unwrap();
+    assert!(saved.contains("limits_deg = [-30.0, 30.0]"), "{saved}");
+    let default_scene = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/nico_grasp.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args([
+            "reproduce",
+            "--preset",
+            "smoke",
+            "--out",
+            d,
+            "--scene",
+            default_scene,
+        ])
+        .env("LAGRASP_DEVICE", "cpu")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("another scene") && err.contains("scene.toml"),
+        "{err}"
     );
 
     // `report` elsewhere rebuilds the same table (reading the preset saved in the runs' folder).

@@ -38,6 +38,13 @@ pub struct CaclaConfig {
     pub lambda_critic: f32,
     /// Adam's ε (burn's default 1e-5; Keras, the author's framework, uses 1e-7: open).
     pub adam_eps: f32,
+    /// Bound b of the actor's output layer at initialisation: its weights and biases are drawn
+    /// from U(-b, b), so the initial policy's mean is ≈ 0 for every state. Not in the paper; the
+    /// DDPG paper's choice (Lillicrap et al. 2016, §7: 3e-3). With the framework's default
+    /// initialisation (`0` keeps it) the untrained actor is a near-constant function whose
+    /// output (|a| up to 0.25 by seed) drifts the shoulder to a joint limit and away from the
+    /// glass for whole runs: the seed, not the method, decided whether a run ever met the glass.
+    pub actor_out_init: f32,
 }
 
 impl Default for CaclaConfig {
@@ -50,6 +57,7 @@ impl Default for CaclaConfig {
             lambda_rec: 0.1,
             lambda_critic: 1.0,
             adam_eps: 1e-5,
+            actor_out_init: 3e-3,
         }
     }
 }
@@ -158,9 +166,12 @@ pub enum Learner {
 }
 
 impl Learner {
-    /// Fresh networks, [`super::burn_learner::initial_networks`]`(seed)`, on `backend`.
+    /// Fresh networks on `backend`: [`super::burn_learner::initial_networks`]`(seed)`, with the
+    /// actor's output layer redrawn from U(-b, b), b = [`CaclaConfig::actor_out_init`].
     pub fn new(cfg: CaclaConfig, backend: &LearnerBackend, seed: u64) -> Result<Self> {
-        Self::with_networks(cfg, backend, &super::burn_learner::initial_networks(seed))
+        let mut n = super::burn_learner::initial_networks(seed);
+        n.init_actor_output(cfg.actor_out_init, seed);
+        Self::with_networks(cfg, backend, &n)
     }
 
     /// A learner with the given networks and fresh optimisers (a policy loaded for `eval`).
@@ -276,6 +287,33 @@ mod tests {
         let mut v = [0.0; LATENT];
         v[k] = 1.0;
         v
+    }
+
+    /// `actor_out_init`: the untrained policy's mean is ≈ 0 for every seed and state, where
+    /// the framework's initialisation leaves a seed-dependent constant (|a| up to ~0.25).
+    #[test]
+    fn the_untrained_actor_is_centred() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        let phi: Vec<[f32; LATENT]> = (0..32)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0.0..2.0)))
+            .collect();
+        let mut largest_default = 0.0f32;
+        for seed in 1..=6 {
+            let l = Learner::new(CaclaConfig::default(), &LearnerBackend::Cpu, seed).unwrap();
+            for a in l.act_mean(&phi).unwrap() {
+                assert!(a.iter().all(|x| x.abs() < 0.02), "seed {seed}: {a:?}");
+            }
+            let keep = CaclaConfig {
+                actor_out_init: 0.0,
+                ..Default::default()
+            };
+            let l = Learner::new(keep, &LearnerBackend::Cpu, seed).unwrap();
+            for a in l.act_mean(&phi).unwrap() {
+                largest_default = a.iter().fold(largest_default, |m, x| m.max(x.abs()));
+            }
+        }
+        assert!(largest_default > 0.1, "{largest_default}");
     }
 
     /// A 5-state chain k → k+1 with reward 1 on the terminal step from state 4: V*(k) = γ^(4−k).

@@ -127,6 +127,19 @@ pub struct Networks {
 }
 
 impl Networks {
+    /// Redraws the actor's output layer (weights and biases) from U(-b, b), seeded; `b = 0`
+    /// keeps the initialisation as it is.
+    pub fn init_actor_output(&mut self, b: f32, seed: u64) {
+        if b <= 0.0 {
+            return;
+        }
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0xAC70_0417);
+        for v in &mut self.actor[ACTOR_OFF[2]..ACTOR_OFF[4]] {
+            *v = rng.random_range(-b..b);
+        }
+    }
+
     /// Checks the sizes (a checkpoint from another layout must not load).
     pub fn check(&self) -> Result<()> {
         let want = [
