@@ -46,8 +46,10 @@ use serde::Serialize;
 
 /// The first 8 bytes of every checkpoint.
 pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
-/// The container and payload layout this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The container and payload layout this build writes and reads. Version 2: the learner's
+/// config gained `actor_out_init` and `rec_reduction`, and the trainer's loss sums their window
+/// (files of version 1 are refused by name, not misread).
+pub const FORMAT_VERSION: u32 = 2;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.
@@ -130,7 +132,7 @@ fn sync_dir(path: &Path) {
     }
 }
 
-/// The bincode settings of format version 1 (both directions).
+/// The bincode settings of the payload (both directions; unchanged since version 1).
 fn options() -> impl Options {
     bincode::DefaultOptions::new()
         .with_fixint_encoding()
@@ -211,7 +213,8 @@ fn decode<R: Read + Seek, T: DeserializeOwned>(r: &mut R, total: u64, kind: &str
     let version = u32::from_le_bytes(h[8..12].try_into()?);
     ensure!(
         version == FORMAT_VERSION,
-        "checkpoint format version {version}; this build reads version {FORMAT_VERSION}"
+        "checkpoint format version {version}; this build reads version {FORMAT_VERSION} (written by \
+         another lagrasp build: retrain, or load it with the build that wrote it)"
     );
     if h[12..28] != want {
         let got = String::from_utf8_lossy(&h[12..28]);
@@ -374,7 +377,7 @@ mod tests {
                     b[8..12].copy_from_slice(&7u32.to_le_bytes());
                     b
                 },
-                "format version 7; this build reads version 1",
+                "format version 7; this build reads version 2",
             ),
         ];
         for (bytes, want) in cases {

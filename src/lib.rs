@@ -9,6 +9,7 @@ pub mod config;
 pub mod eval;
 pub mod gpu;
 pub mod imagination;
+pub mod inspect;
 pub mod plot;
 pub mod policy;
 pub mod render;

@@ -107,10 +107,31 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Can a trained run's networks tell states apart? Encoder liveness per layer, φ's spread,
+    /// and how V and the actor vary over a seeded set of states.
+    Inspect {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        device: DeviceArgs,
+        /// The run folder (its policy.bin).
+        #[arg(long)]
+        run: PathBuf,
+        /// Environments rendered at each step.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Random steps (hand open) per environment; each step's frames are measured.
+        #[arg(long, default_value_t = 6)]
+        steps: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Reproduce §V: Table I, Fig. 4 and Fig. 5 (3 variants × K seeds, LA at several D_max).
     /// Finished runs are not redone; interrupted ones resume from their checkpoint.
     Reproduce {
-        /// `paper` (10K episodes, 5 seeds), `cpu` (this 2-core machine, 2-3 h), `smoke` (a minute).
+        /// `paper` (10K episodes, 5 seeds), `cpu` (3 seeds × 800 episodes, sized for 2 cores), `smoke`
+        /// (a minute).
         #[arg(long, value_enum, default_value = "cpu")]
         preset: lagrasp::reproduce::PresetName,
         /// Seeds per variant (default: the preset's).
@@ -440,6 +461,41 @@ fn main() -> Result<()> {
                 out.display(),
                 renderer.kind()
             );
+        }
+        Cmd::Inspect {
+            common,
+            device,
+            run,
+            envs,
+            steps,
+            json,
+        } => {
+            let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
+            let dev = device.resolve()?;
+            let learner = lagrasp::train::load_policy(&run, &dev)?;
+            let i = lagrasp::inspect::inspect(&learner, &scene, envs, steps, common.seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&i)?);
+            } else {
+                let [c1, c2, c3, phi] = i.encoder.live;
+                println!(
+                    "{} frames: live conv1 {:.0}%, conv2 {:.0}%, conv3 {:.0}%, φ {:.0}% of units; \
+                     φ spread {:.3e} (relative {:.3e}); V {:.3} ± {:.3e}; Ac [{:.3} ± {:.3e}, {:.3} ± {:.3e}]",
+                    i.frames,
+                    100.0 * c1,
+                    100.0 * c2,
+                    100.0 * c3,
+                    100.0 * phi,
+                    i.encoder.latent_spread,
+                    i.latent_cv,
+                    i.value_mean,
+                    i.value_std,
+                    i.action_mean[0],
+                    i.action_std[0],
+                    i.action_mean[1],
+                    i.action_std[1]
+                );
+            }
         }
         Cmd::Eval {
             common,

@@ -7,7 +7,8 @@
 //!   convergence (mean over the last `window` episodes), mean ± std over seeds, beside the
 //!   paper's Table I;
 //! - `fig4.png`: the moving-average return of each Table I variant, mean over seeds ±1 std;
-//! - `fig5.png`: the same for LA-imagination at each D_max, with Deep ICAC for reference.
+//! - `fig5.png`: the same for LA-imagination at each D_max, with Deep ICAC for reference;
+//! - `runs.md`: one row per run (its seed's figures, and how its last episodes ended).
 //!
 //! Runs made on other machines merge: pass all their folders.
 
@@ -28,12 +29,25 @@ pub const PAPER_TABLE1: [(ImaginationKind, f64, f64); 3] = [
     (ImaginationKind::La, 5.571, 9.4),
 ];
 
-/// One finished run: its config and its returns in episode order.
+/// One finished run: its config and its episodes in order.
 #[derive(Clone, Debug)]
 pub struct Run {
     pub dir: PathBuf,
     pub cfg: TrainConfig,
+    /// ext_return of each episode.
     pub returns: Vec<f64>,
+    pub episodes: Vec<Episode>,
+}
+
+/// The `metrics.csv` columns of one episode that the per-run table reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Episode {
+    pub success: bool,
+    pub toppled: bool,
+    pub steps: f64,
+    pub int_return: f64,
+    pub imagined: f64,
+    pub itm_nodes: f64,
 }
 
 /// Reads the finished runs under each of `dirs` (the folders themselves, their `runs/`
@@ -62,7 +76,7 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
         }
         let cfg = TrainConfig::load(&dir.join("config.toml"))?;
         let metrics = dir.join("metrics.csv");
-        let returns = read_returns(&metrics)?;
+        let (returns, episodes) = read_metrics(&metrics)?;
         anyhow::ensure!(
             returns.len() == cfg.episodes,
             "{} has {} episodes, but its run finished with `episodes` = {} in config.toml",
@@ -70,7 +84,12 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
             returns.len(),
             cfg.episodes
         );
-        runs.push(Run { dir, cfg, returns });
+        runs.push(Run {
+            dir,
+            cfg,
+            returns,
+            episodes,
+        });
     }
     // One run per (variant, D_max, seed), and one episode count per (variant, D_max): folders
     // from several machines merge, they must not double-count or mix protocols.
@@ -100,8 +119,8 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
     Ok(runs)
 }
 
-/// ext_return of each row of a `metrics.csv`, in episode order.
-fn read_returns(path: &Path) -> Result<Vec<f64>> {
+/// The rows of a `metrics.csv` in episode order: ext_return, and the rest of [`Episode`].
+fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut lines = text.lines();
@@ -112,19 +131,41 @@ fn read_returns(path: &Path) -> Result<Vec<f64>> {
             .position(|h| *h == name)
             .with_context(|| format!("{} has no `{name}` column", path.display()))
     };
-    let (ep, ret) = (col("episode")?, col("ext_return")?);
+    let cols = [
+        "episode",
+        "ext_return",
+        "success",
+        "toppled",
+        "steps",
+        "int_return",
+        "imagined",
+        "itm_nodes",
+    ]
+    .map(col);
+    let mut c = [0usize; 8];
+    for (k, r) in cols.into_iter().enumerate() {
+        c[k] = r?;
+    }
     let mut rows = Vec::new();
     for (i, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
-        let parse = |c: usize| -> Result<f64> {
-            f.get(c)
-                .and_then(|v| v.parse().ok())
-                .with_context(|| format!("{} line {}: bad field {}", path.display(), i + 2, c + 1))
+        let parse = |k: usize| -> Result<f64> {
+            f.get(c[k]).and_then(|v| v.parse().ok()).with_context(|| {
+                format!("{} line {}: bad field {}", path.display(), i + 2, c[k] + 1)
+            })
         };
-        rows.push((parse(ep)? as u64, parse(ret)?));
+        let e = Episode {
+            success: parse(2)? != 0.0,
+            toppled: parse(3)? != 0.0,
+            steps: parse(4)?,
+            int_return: parse(5)?,
+            imagined: parse(6)?,
+            itm_nodes: parse(7)?,
+        };
+        rows.push((parse(0)? as u64, parse(1)?, e));
     }
     rows.sort_by_key(|r| r.0);
-    Ok(rows.into_iter().map(|r| r.1).collect())
+    Ok(rows.into_iter().map(|r| (r.1, r.2)).unzip())
 }
 
 /// Mean and sample standard deviation (0 for one value).
@@ -272,6 +313,47 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
     t
 }
 
+/// One row per run, sorted by (variant, D_max, seed): its learning speed and convergence (the
+/// figures Table I averages), and over the last `window` episodes the success and topple rates,
+/// the mean episode length, r_int per real step, imagined transitions per real step, and the
+/// ITM's nodes at the end.
+pub fn runs_table(runs: &[Run], window: usize) -> String {
+    let mut t = format!(
+        "| run | learning speed | convergence | last {window}: success | topple | steps per \
+         episode | r_int per step | imagined per step | ITM nodes at the end |\n\
+         |---|---|---|---|---|---|---|---|---|\n"
+    );
+    for (_, group) in group(runs) {
+        for r in group {
+            let n = r.returns.len();
+            let w = window.min(n).max(1);
+            let last = &r.episodes[n.saturating_sub(w)..];
+            let k = last.len().max(1) as f64;
+            let steps: f64 = last.iter().map(|e| e.steps).sum();
+            let per_step =
+                |f: fn(&Episode) -> f64| last.iter().map(f).sum::<f64>() / steps.max(1.0);
+            let share =
+                |f: fn(&Episode) -> bool| 100.0 * last.iter().filter(|e| f(e)).count() as f64 / k;
+            t.push_str(&format!(
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} |\n",
+                r.dir.file_name().map_or_else(
+                    || r.dir.display().to_string(),
+                    |f| f.to_string_lossy().into_owned()
+                ),
+                mean_std(&r.returns).0,
+                mean_std(&r.returns[n.saturating_sub(w)..]).0,
+                share(|e| e.success),
+                share(|e| e.toppled),
+                steps / k,
+                per_step(|e| e.int_return),
+                per_step(|e| e.imagined),
+                last.last().map_or(0.0, |e| e.itm_nodes),
+            ));
+        }
+    }
+    t
+}
+
 /// One curve of a figure: mean and std over seeds of the smoothed returns.
 pub struct Curve {
     pub label: String,
@@ -303,7 +385,7 @@ pub fn curve(label: &str, runs: &[&Run], smoothing: usize) -> Curve {
     }
 }
 
-/// Writes `table1.md`, `fig4.png` and `fig5.png` into `out` from the finished runs under `dirs`.
+/// Writes `table1.md`, `runs.md`, `fig4.png` and `fig5.png` into `out` from the finished runs under `dirs`.
 /// The D_max of Table I, the smoothing and the convergence window come from the first
 /// `preset.toml` found in `out`, then in `dirs` (what `reproduce` saved), else from the paper
 /// preset (said on stderr).
@@ -337,6 +419,10 @@ pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let table = table1(&runs, preset.d_max, preset.convergence_window);
     crate::checkpoint::write_atomic(out.join("table1.md"), table.as_bytes())?;
+    crate::checkpoint::write_atomic(
+        out.join("runs.md"),
+        runs_table(&runs, preset.convergence_window).as_bytes(),
+    )?;
 
     let g = group(&runs);
     let label = |v: &str| match v {
@@ -401,5 +487,36 @@ mod tests {
         let (m, s) = mean_std(&[1.0, 2.0, 3.0]);
         assert!((m - 2.0).abs() < 1e-12 && (s - 1.0).abs() < 1e-12);
         assert_eq!(mean_std(&[5.0]), (5.0, 0.0));
+    }
+
+    /// The per-run table's figures, by hand: 4 episodes, window 2 (the last two: a grasp in 4
+    /// steps and a topple in 6).
+    #[test]
+    fn runs_table_summarises_the_last_episodes() {
+        let ep = |success, toppled, steps: f64| Episode {
+            success,
+            toppled,
+            steps,
+            int_return: steps * 0.5,
+            imagined: steps * 2.0,
+            itm_nodes: 3.0,
+        };
+        let run = Run {
+            dir: PathBuf::from("runs/la-d7-s1"),
+            cfg: TrainConfig::default(),
+            returns: vec![0.0, 0.0, 10.0, -10.0],
+            episodes: vec![
+                ep(false, false, 50.0),
+                ep(false, false, 50.0),
+                ep(true, false, 4.0),
+                ep(false, true, 6.0),
+            ],
+        };
+        let t = runs_table(&[run], 2);
+        let row = t.lines().nth(2).unwrap();
+        assert_eq!(
+            row,
+            "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 |"
+        );
     }
 }

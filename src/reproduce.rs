@@ -95,8 +95,9 @@ impl Preset {
         }
     }
 
-    /// This 2-core machine in about 2 hours with `--jobs 2`: 3 seeds, 800 episodes per run (18
-    /// runs, 8% of the paper's 10K), and three deviations from the paper's settings:
+    /// Sized for this 2-core machine with `--jobs 2` (not yet timed end to end with these
+    /// settings): 3 seeds, 800 episodes per run (18 runs, 8% of the paper's 10K), and three
+    /// deviations from the paper's settings:
     /// - both replay buffers scaled with the episodes (×0.08: B_pixel 4.8K, B_latent 16K), so a
     ///   buffer holds the same share of a run as in the paper. At full size neither would ever
     ///   evict here, and the critic and actor would keep training on the latents of the first,

@@ -35,7 +35,7 @@ use crate::imagination::{Imagination, ImaginedTransition};
 use crate::render::{Renderer, FRAME_LEN};
 use crate::scene::SceneSpec;
 use crate::sim::{env_seed, StepOutcome, VecEnv};
-use crate::world_model::{Action, Latent, StepInputs, WorldModel};
+use crate::world_model::{Action, Latent, StepInputs, WorldModel, LATENT_DIM as LATENT};
 
 /// Salt of the trainer's own RNG stream (exploration noise and replay sampling).
 const TRAINER_SEED_SALT: u64 = 0x7472_6169_6e65_7231;
@@ -63,15 +63,77 @@ struct Running {
     imagined: usize,
 }
 
-/// The running means of the latest updates (written to `losses.csv`).
+/// What `losses.csv` reports: sums over the steps since its last row (each row gives their
+/// means and starts a new window), and the update counts so far.
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Losses {
-    pub rec: f32,
-    pub critic: f32,
-    pub latent_critic: f32,
-    pub actor: f32,
+    /// Σ L_rec, Σ L_critic of Eq. 5 over the window's pixel updates.
+    rec: f64,
+    critic: f64,
+    /// Σ of the latent critic loss and the CACLA actor loss over the window's latent updates.
+    latent_critic: f64,
+    actor: f64,
+    /// Σ over the window's steps of φ's live share, spread and relative spread (see
+    /// [`latent_health`]).
+    latent_live: f64,
+    latent_spread: f64,
+    latent_cv: f64,
+    /// Pixel updates, latent updates and steps in the window.
+    window_ae: u64,
+    window_latent: u64,
+    window_steps: u64,
+    /// Updates since the run began.
     pub ae_updates: u64,
     pub latent_updates: u64,
+}
+
+impl Losses {
+    /// The window's means, in `losses.csv`'s column order (an empty field where the window had
+    /// no update of that kind), and a new window.
+    fn take_row(&mut self) -> [String; 7] {
+        let mean = |sum: f64, n: u64| {
+            if n > 0 {
+                format!("{}", (sum / n as f64) as f32)
+            } else {
+                String::new()
+            }
+        };
+        let row = [
+            mean(self.rec, self.window_ae),
+            mean(self.critic, self.window_ae),
+            mean(self.latent_critic, self.window_latent),
+            mean(self.actor, self.window_latent),
+            mean(self.latent_live, self.window_steps),
+            mean(self.latent_spread, self.window_steps),
+            mean(self.latent_cv, self.window_steps),
+        ];
+        *self = Self {
+            ae_updates: self.ae_updates,
+            latent_updates: self.latent_updates,
+            ..Self::default()
+        };
+        row
+    }
+}
+
+/// How much state the latents of one step carry, as (live, spread, cv):
+/// - live: the share of φ's units that are > 0 in some environment (a ReLU unit at 0 for every
+///   input gets no gradient and stays dead);
+/// - spread: the mean over the units of their standard deviation across environments (0: the
+///   encoder maps every frame to the same φ, and nothing downstream can tell states apart);
+/// - cv: Σ_k std_k / Σ_k |mean_k|, the spread relative to φ's scale (a φ that is a large
+///   constant plus tiny variations has a cv near 0, however large its spread).
+pub fn latent_health(phi: &[Latent]) -> (f32, f32, f32) {
+    let n = phi.len().max(1) as f32;
+    let (mut live, mut spread, mut scale) = (0, 0.0, 0.0);
+    for k in 0..LATENT {
+        live += phi.iter().any(|p| p[k] > 0.0) as usize;
+        let m = phi.iter().map(|p| p[k]).sum::<f32>() / n;
+        spread += (phi.iter().map(|p| (p[k] - m).powi(2)).sum::<f32>() / n).sqrt();
+        scale += m.abs();
+    }
+    let cv = if scale > 0.0 { spread / scale } else { 0.0 };
+    (live as f32 / LATENT as f32, spread / LATENT as f32, cv)
 }
 
 /// All the state of a training run.
@@ -315,6 +377,11 @@ impl Trainer {
         let n = self.cfg.envs;
         // 1. φ_t = f(s_t).
         let phi = self.learner.encode(&self.frames)?;
+        let (live, spread, cv) = latent_health(&phi);
+        self.losses.latent_live += live as f64;
+        self.losses.latent_spread += spread as f64;
+        self.losses.latent_cv += cv as f64;
+        self.losses.window_steps += 1;
 
         // 2. a_t = clip(Ac(φ_t) + N(0, σ²)).
         let mean = self.learner.act_mean(&phi)?;
@@ -483,9 +550,9 @@ impl Trainer {
             self.b_pixel.per.update(i, d);
         }
         self.learner.update_target();
-        let k = self.losses.ae_updates as f32;
-        self.losses.rec = (self.losses.rec * k + st.rec_loss) / (k + 1.0);
-        self.losses.critic = (self.losses.critic * k + st.critic_loss) / (k + 1.0);
+        self.losses.rec += st.rec_loss as f64;
+        self.losses.critic += st.critic_loss as f64;
+        self.losses.window_ae += 1;
         self.losses.ae_updates += 1;
         Ok(())
     }
@@ -518,9 +585,9 @@ impl Trainer {
             self.b_latent.per.update(i, d);
         }
         self.learner.update_target();
-        let k = self.losses.latent_updates as f32;
-        self.losses.latent_critic = (self.losses.latent_critic * k + st.critic_loss) / (k + 1.0);
-        self.losses.actor = (self.losses.actor * k + st.actor_loss) / (k + 1.0);
+        self.losses.latent_critic += st.critic_loss as f64;
+        self.losses.actor += st.actor_loss as f64;
+        self.losses.window_latent += 1;
         self.losses.latent_updates += 1;
         Ok(())
     }
@@ -559,7 +626,7 @@ impl RunFiles {
             )?,
             losses: open(
                 "losses.csv",
-                "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates",
+                "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv",
             )?,
             dir: dir.to_path_buf(),
         })
@@ -613,19 +680,14 @@ impl RunFiles {
         Ok(())
     }
 
-    pub fn losses(&mut self, t: &Trainer) -> Result<()> {
-        let l = &t.losses;
+    /// One `losses.csv` row: the means over the steps since the previous row (and a new window).
+    pub fn losses(&mut self, t: &mut Trainer) -> Result<()> {
+        let (env_steps, episodes) = (t.env_steps, t.episodes);
+        let (ae, latent) = (t.losses.ae_updates, t.losses.latent_updates);
+        let [rec, critic, latent_critic, actor, live, spread, cv] = t.losses.take_row();
         writeln!(
             self.losses,
-            "{},{},{},{},{},{},{},{}",
-            t.env_steps,
-            t.episodes,
-            l.rec,
-            l.critic,
-            l.latent_critic,
-            l.actor,
-            l.ae_updates,
-            l.latent_updates
+            "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv}"
         )?;
         Ok(())
     }
@@ -706,7 +768,7 @@ pub fn run(
         if rows.is_empty() {
             continue;
         }
-        files.losses(&t)?;
+        files.losses(&mut t)?;
         t.losses_rows += 1;
         files.flush()?;
         let last: Vec<&bool> = recent.iter().rev().take(100).collect();
@@ -757,4 +819,46 @@ fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
         success_rate: successes as f64 / n.max(1) as f64,
         itm_nodes: t.world_model.nodes(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latent_health_counts_live_units_and_spread() {
+        let mut a = [0.0; LATENT];
+        let mut b = [0.0; LATENT];
+        // Unit 0 is 1 in both (alive, no spread); unit 1 is 0 and 2 (alive, std 1).
+        a[0] = 1.0;
+        b[0] = 1.0;
+        b[1] = 2.0;
+        let (live, spread, cv) = latent_health(&[a, b]);
+        assert_eq!(live, 2.0 / LATENT as f32);
+        assert!((spread - 1.0 / LATENT as f32).abs() < 1e-7, "{spread}");
+        // Σ std = 1 over Σ |mean| = 1 + 1.
+        assert!((cv - 0.5).abs() < 1e-7, "{cv}");
+        // The same φ for every frame: no state at all.
+        assert_eq!(latent_health(&[a, a, a]).1, 0.0);
+        assert_eq!(latent_health(&[a, a, a]).2, 0.0);
+    }
+
+    #[test]
+    fn a_losses_row_is_the_window_mean_and_starts_a_new_window() {
+        let mut l = Losses::default();
+        for x in [1.0, 3.0] {
+            l.rec += x;
+            l.critic += 2.0 * x;
+            l.window_ae += 1;
+            l.ae_updates += 1;
+        }
+        l.latent_live += 0.5;
+        l.window_steps += 1;
+        let row = l.take_row();
+        assert_eq!(row[..2], ["2".to_string(), "4".to_string()]);
+        assert_eq!(row[2], "", "no latent update in the window");
+        assert_eq!(row[4], "0.5");
+        assert_eq!(l.ae_updates, 2, "the totals carry on");
+        assert_eq!(l.take_row()[0], "", "the next window is empty");
+    }
 }

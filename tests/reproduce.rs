@@ -52,6 +52,10 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     }
     assert!(png_size(&dir.join("fig4.png")).0 > 100);
     assert!(png_size(&dir.join("fig5.png")).0 > 100);
+    // runs.md: a header, its rule, and one row per run.
+    let per_run = std::fs::read_to_string(dir.join("runs.md")).unwrap();
+    assert_eq!(per_run.lines().count(), 2 + 8, "{per_run}");
+    assert!(per_run.contains("| la-d1-s2 |"), "{per_run}");
     for run in ["none-d7-s1", "la-d1-s2"] {
         let m = std::fs::read_to_string(dir.join("runs").join(run).join("metrics.csv")).unwrap();
         assert_eq!(m.lines().count(), 1 + 4, "{run}: 4 episodes");

@@ -73,10 +73,26 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     let ae_updates: u64 = last[6].parse().unwrap();
     let latent_updates: u64 = last[7].parse().unwrap();
     assert!(ae_updates > 0 && latent_updates > 0, "{last:?}");
-    for v in &last[2..6] {
-        let x: f32 = v.parse().unwrap();
-        assert!(x.is_finite() && x >= 0.0, "loss {x}");
+    // Each row holds the means since the previous row: the four losses (empty where that
+    // window had no update of the kind), then φ's live share in [0, 1], its spread and its
+    // relative spread.
+    let mut with_losses = 0;
+    for r in &losses {
+        assert_eq!(r.len(), 11, "{r:?}");
+        for v in r[2..6].iter().filter(|v| !v.is_empty()) {
+            let x: f32 = v.parse().unwrap();
+            assert!(x.is_finite() && x >= 0.0, "loss {x}");
+        }
+        with_losses += r[2..6].iter().all(|v| !v.is_empty()) as usize;
+        let live: f32 = r[8].parse().unwrap();
+        let spread: f32 = r[9].parse().unwrap();
+        let cv: f32 = r[10].parse().unwrap();
+        assert!(
+            (0.0..=1.0).contains(&live) && spread >= 0.0 && cv >= 0.0,
+            "{r:?}"
+        );
     }
+    assert!(with_losses > 0, "{losses:?}");
 }
 
 /// A run stopped right after a checkpoint (as a kill would) and resumed gives the same episodes

@@ -7,7 +7,7 @@
 //!
 //! - TD target: y = r + γ V′(s′) (Eq. 2), no bootstrap past a terminal; δ = y − V(s).
 //! - Pixel update (Eq. 5): L = λ_rec·L_rec + λ_critic·L_critic on a minibatch of B_pixel, with
-//!   L_rec the mean squared reconstruction error and L_critic the importance-weighted mean of δ².
+//!   L_rec the squared reconstruction error per frame (summed, or averaged: `rec_reduction`) and L_critic the importance-weighted mean of δ².
 //! - Latent update: the critic head on φ from B_latent (weighted δ²), and CACLA (Eq. 4): the actor
 //!   regresses toward the taken action only where δ > 0.
 //! - Targets: V′ = (f′, V′) is a copy of the encoder and the critic head, θ′ ← τθ + (1−τ)θ′.
@@ -141,7 +141,10 @@ impl BurnLearner {
         let delta = y - v;
         let w = column(b.weight, &self.device);
         let l_critic = delta.clone().powi_scalar(2).mul(w).mean();
-        let l_rec = (rec - s).powi_scalar(2).mean();
+        let l_rec = (rec - s)
+            .powi_scalar(2)
+            .mean()
+            .mul_scalar(crate::render::FRAME_LEN as f32 / self.cfg.rec_reduction.per_frame());
         let loss = l_rec.clone().mul_scalar(self.cfg.lambda_rec)
             + l_critic.clone().mul_scalar(self.cfg.lambda_critic);
         let td_error = tensor_to_vec(delta.detach().inner())?;

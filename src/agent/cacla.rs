@@ -3,7 +3,7 @@
 //!
 //! - TD target: y = r + γ V′(s′) (Eq. 2), no bootstrap past a terminal; δ = y − V(s).
 //! - Pixel update (Eq. 5): L = λ_rec·L_rec + λ_critic·L_critic on a minibatch of B_pixel, with
-//!   L_rec the mean squared reconstruction error and L_critic the importance-weighted mean of δ².
+//!   L_rec the squared reconstruction error per frame (summed, or averaged: `rec_reduction`) and L_critic the importance-weighted mean of δ².
 //! - Latent update: the critic head on φ from B_latent (weighted δ²), and CACLA (Eq. 4): the actor
 //!   regresses toward the taken action only where δ > 0.
 //! - Targets: V′ = (f′, V′) is a copy of the encoder and the critic head, θ′ ← τθ + (1−τ)θ′.
@@ -45,6 +45,32 @@ pub struct CaclaConfig {
     /// output (|a| up to 0.25 by seed) drifts the shoulder to a joint limit and away from the
     /// glass for whole runs: the seed, not the method, decided whether a run ever met the glass.
     pub actor_out_init: f32,
+    /// How L_rec of Eq. 5 reduces over a frame's 3·32·64 values (the minibatch is averaged
+    /// either way). Eq. 5 prints the squared L2 norm ‖g(φ) − s‖², a sum (`sum`, the default);
+    /// `mean` is the per-value mean (Keras's `mse`), 6144 times smaller. Measured: with `mean`
+    /// and λ_rec = 0.1 the critic's gradient dominates the encoder and its latent collapses to
+    /// one φ for every frame within ten episodes (docs/RESULTS.md).
+    pub rec_reduction: RecReduction,
+}
+
+/// The reduction of L_rec over one frame's values (see [`CaclaConfig::rec_reduction`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RecReduction {
+    /// ‖g(φ) − s‖²: summed over the frame's values (Eq. 5 as printed).
+    Sum,
+    /// The mean over the frame's values.
+    Mean,
+}
+
+impl RecReduction {
+    /// The divisor of a frame's Σ (g(φ) − s)².
+    pub fn per_frame(self) -> f32 {
+        match self {
+            Self::Sum => 1.0,
+            Self::Mean => crate::render::FRAME_LEN as f32,
+        }
+    }
 }
 
 impl Default for CaclaConfig {
@@ -58,6 +84,7 @@ impl Default for CaclaConfig {
             lambda_critic: 1.0,
             adam_eps: 1e-5,
             actor_out_init: 3e-3,
+            rec_reduction: RecReduction::Sum,
         }
     }
 }

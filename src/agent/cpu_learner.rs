@@ -116,6 +116,15 @@ fn ten<'a>(v: &'a [f32], off: &[usize], i: usize) -> &'a [f32] {
 }
 
 /// The three networks as flat vectors: what both learners can export and import.
+/// [`CpuLearner::encoder_activity`]: shares of live units per encoder layer, and φ's spread.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct EncoderActivity {
+    /// conv 1, conv 2, conv 3 (channels alive anywhere), φ (units alive for some frame).
+    pub live: [f32; 4],
+    /// Mean over φ's units of the standard deviation across the frames.
+    pub latent_spread: f32,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Networks {
     /// (f, g, V): [`NET_SIZES`].
@@ -322,7 +331,7 @@ fn td_target(
 /// Loss coefficients of one pixel minibatch of size B.
 #[derive(Clone, Copy)]
 struct Coef {
-    /// ∂(λ_rec·L_rec)/∂rec = rec_coef·(rec − s): 2λ_rec / (B·|s|).
+    /// ∂(λ_rec·L_rec)/∂rec = rec_coef·(rec − s): 2λ_rec / (B·k), k = 1 (sum) or |s| (mean).
     rec: f32,
     /// ∂(λ_critic·L_critic)/∂V = −critic_coef·w·δ: 2λ_critic / B.
     critic: f32,
@@ -778,6 +787,52 @@ impl CpuLearner {
         chunks.concat()
     }
 
+    /// How alive the encoder is on `frames`: per layer (conv 1-3, then φ), the share of its
+    /// units (channels for conv layers) that are > 0 somewhere in some frame, and the mean over
+    /// φ's 16 units of their standard deviation across the frames. A unit at 0 for every input
+    /// gets no gradient through its ReLU and stays dead; a φ with no spread carries no state.
+    pub fn encoder_activity(&self, frames: &[u8]) -> EncoderActivity {
+        let (simd, net) = (self.simd, &self.nets.net);
+        let mut wk = EncWork::new();
+        let mut alive = [
+            vec![false; E1.c_out],
+            vec![false; E2.c_out],
+            vec![false; E3.c_out],
+            vec![false; LATENT],
+        ];
+        let mut phis = Vec::new();
+        for f in frames.chunks_exact(FRAME_LEN) {
+            encoder(simd, net, f, &mut wk);
+            for (layer, h) in [&wk.h1, &wk.h2, &wk.h3].into_iter().enumerate() {
+                for (c, a) in alive[layer].iter_mut().enumerate() {
+                    *a |= h[c * PLANE..(c + 1) * PLANE].iter().any(|&x| x > 0.0);
+                }
+            }
+            for (a, &x) in alive[3].iter_mut().zip(&wk.phi) {
+                *a |= x > 0.0;
+            }
+            phis.push(wk.phi);
+        }
+        let n = phis.len().max(1) as f32;
+        let spread = (0..LATENT)
+            .map(|k| {
+                let m = phis.iter().map(|p| p[k]).sum::<f32>() / n;
+                (phis.iter().map(|p| (p[k] - m).powi(2)).sum::<f32>() / n).sqrt()
+            })
+            .sum::<f32>()
+            / LATENT as f32;
+        let share = |v: &Vec<bool>| v.iter().filter(|&&a| a).count() as f32 / v.len() as f32;
+        EncoderActivity {
+            live: [
+                share(&alive[0]),
+                share(&alive[1]),
+                share(&alive[2]),
+                share(&alive[3]),
+            ],
+            latent_spread: spread,
+        }
+    }
+
     /// The actor's mean action Ac(φ).
     pub fn act_mean(&self, phi: &[[f32; LATENT]]) -> Vec<[f32; ACTIONS]> {
         let mut h = [0.0; HEAD_HIDDEN];
@@ -809,7 +864,7 @@ impl CpuLearner {
         assert_eq!(b.s.len(), n * FRAME_LEN);
         let prep = Prepared::new(&self.nets.net);
         let coef = Coef {
-            rec: 2.0 * self.cfg.lambda_rec / (n * FRAME_LEN) as f32,
+            rec: 2.0 * self.cfg.lambda_rec / (n as f32 * self.cfg.rec_reduction.per_frame()),
             critic: 2.0 * self.cfg.lambda_critic / n as f32,
         };
         let groups = n.div_ceil(GROUP);
@@ -849,7 +904,7 @@ impl CpuLearner {
             td_error.extend(d);
             sq += s as f64;
         }
-        let rec_loss = (sq / (n * FRAME_LEN) as f64) as f32;
+        let rec_loss = (sq / (n as f64 * self.cfg.rec_reduction.per_frame() as f64)) as f32;
         let critic_loss = weighted_mse(&td_error, b.weight);
         finite(rec_loss, "reconstruction loss")?;
         finite(critic_loss, "critic loss")?;
