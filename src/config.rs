@@ -42,8 +42,15 @@ pub struct TrainConfig {
     pub latent_updates_per_transition: f64,
     /// Updates start once a buffer holds this many transitions (not in the paper: one minibatch).
     pub learning_starts: usize,
-    /// Weight of r_int in the reward the critic learns, r = r_ext + w·r_int (ICAC: 1).
+    /// Weight of r_int in the reward the critic learns, r = r_ext + w·(r_int − b) (ICAC: 1).
     pub intrinsic_weight: f32,
+    /// Centre r_int by its running mean b over the last K real transitions (an exact mean for
+    /// the first K, then an exponential one with rate 1/K); 0 keeps b = 0, the paper's r_int.
+    /// Not in the paper. Eq. 7-8 make r_int ≥ 0, so uncentred it is a bonus for every step
+    /// alive, worth more than a grasp that ends the episode (docs/RESULTS.md); centred, it is
+    /// in [−1, 1] (the range §V names), rewards the steps more interesting than usual and
+    /// leaves the value of simply staying alive at ≈ 0.
+    pub intrinsic_centering: u64,
     /// Checkpoint every K finished episodes (and at the end).
     pub checkpoint_every: usize,
     /// Worker threads for physics and CPU rendering (0 = all cores).
@@ -68,6 +75,7 @@ impl Default for TrainConfig {
             latent_updates_per_transition: 15.0,
             learning_starts: 64,
             intrinsic_weight: 1.0,
+            intrinsic_centering: 0,
             checkpoint_every: 100,
             threads: 0,
             cacla: CaclaConfig::default(),

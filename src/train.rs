@@ -57,6 +57,31 @@ pub struct EpisodeRow {
 }
 
 /// Per-environment running totals of the current episode.
+/// The running mean b of r_int over the last K real transitions
+/// ([`TrainConfig::intrinsic_centering`]).
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct IntrinsicBaseline {
+    mean: f64,
+    seen: u64,
+}
+
+impl IntrinsicBaseline {
+    /// r_int − b, with b the mean before this transition; then b takes r_int in. `k = 0`: r_int.
+    pub fn centre(&mut self, r_int: f32, k: u64) -> f32 {
+        if k == 0 {
+            return r_int;
+        }
+        let centred = if self.seen == 0 {
+            0.0
+        } else {
+            r_int - self.mean as f32
+        };
+        self.seen += 1;
+        self.mean += (r_int as f64 - self.mean) / self.seen.min(k) as f64;
+        centred
+    }
+}
+
 #[derive(Clone, Default, serde::Serialize, serde::Deserialize)]
 struct Running {
     int_return: f32,
@@ -150,6 +175,7 @@ pub struct Trainer {
     /// s_t of every environment, `[N, 3, 32, 64]` u8.
     frames: Vec<u8>,
     running: Vec<Running>,
+    r_int_baseline: IntrinsicBaseline,
     /// Update budgets carried over between steps (fractional ratios).
     ae_budget: f64,
     latent_budget: f64,
@@ -202,6 +228,7 @@ struct TrainerStateRef<'a> {
     b_latent: &'a LatentReplay,
     rng: &'a Pcg64,
     running: &'a [Running],
+    r_int_baseline: &'a IntrinsicBaseline,
     ae_budget: f64,
     latent_budget: f64,
     env_steps: u64,
@@ -224,6 +251,7 @@ struct TrainerState {
     b_latent: LatentReplay,
     rng: Pcg64,
     running: Vec<Running>,
+    r_int_baseline: IntrinsicBaseline,
     ae_budget: f64,
     latent_budget: f64,
     env_steps: u64,
@@ -256,6 +284,7 @@ impl Trainer {
             b_latent: LatentReplay::new(cfg.latent_buffer, cfg.per.clone()),
             rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 0)),
             running: vec![Running::default(); n],
+            r_int_baseline: IntrinsicBaseline::default(),
             env,
             renderer,
             learner,
@@ -300,6 +329,7 @@ impl Trainer {
             b_latent: &self.b_latent,
             rng: &self.rng,
             running: &self.running,
+            r_int_baseline: &self.r_int_baseline,
             ae_budget: self.ae_budget,
             latent_budget: self.latent_budget,
             env_steps: self.env_steps,
@@ -351,6 +381,7 @@ impl Trainer {
             rng: st.rng,
             frames: st.frames,
             running: st.running,
+            r_int_baseline: st.r_int_baseline,
             ae_budget: st.ae_budget,
             latent_budget: st.latent_budget,
             env_steps: st.env_steps,
@@ -429,7 +460,10 @@ impl Trainer {
 
         // 5. Store the real transitions, r = r_ext + w·r_int.
         for e in 0..n {
-            let r = r_ext[e] + self.cfg.intrinsic_weight * report.r_int[e];
+            let r_int = self
+                .r_int_baseline
+                .centre(report.r_int[e], self.cfg.intrinsic_centering);
+            let r = r_ext[e] + self.cfg.intrinsic_weight * r_int;
             let fr = e * FRAME_LEN..(e + 1) * FRAME_LEN;
             self.b_pixel.push(
                 &self.frames[fr.clone()],
@@ -824,6 +858,19 @@ fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_intrinsic_baseline_is_the_running_mean_then_exponential() {
+        let mut b = IntrinsicBaseline::default();
+        assert_eq!(b.centre(0.7, 0), 0.7, "k = 0 keeps r_int");
+        // k = 2: the first value has no baseline yet; then the exact mean of the first 2, then
+        // b += (r − b) / 2.
+        assert_eq!(b.centre(0.4, 2), 0.0);
+        assert!((b.centre(0.2, 2) - (0.2 - 0.4)).abs() < 1e-7);
+        assert!((b.mean - 0.3).abs() < 1e-6);
+        assert!((b.centre(0.9, 2) - (0.9 - 0.3)).abs() < 1e-7);
+        assert!((b.mean - 0.6).abs() < 1e-6);
+    }
 
     #[test]
     fn latent_health_counts_live_units_and_spread() {

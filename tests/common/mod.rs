@@ -30,11 +30,17 @@ pub fn frames(n: usize) -> Vec<u8> {
     frames
 }
 
+/// |a − b| relative to max(1, |a|).
+fn rel(a: f32, b: f32) -> f32 {
+    (a - b).abs() / a.abs().max(1.0)
+}
+
 /// What [`learner_parity`] measured: the largest difference of each quantity.
 #[derive(Debug, Default)]
 pub struct Parity {
     pub phi: f32,
     pub td_error: f32,
+    /// Relative to max(1, |loss|): L_rec is a sum over a frame's 6,144 values (~10-50 here).
     pub losses: f32,
     pub net: f32,
     pub actor: f32,
@@ -112,8 +118,8 @@ pub fn learner_parity_at(
         p.td_error = p.td_error.max(max_diff(&u.td_error, &v.td_error));
         p.losses = p
             .losses
-            .max((u.rec_loss - v.rec_loss).abs())
-            .max((u.critic_loss - v.critic_loss).abs());
+            .max(rel(u.rec_loss, v.rec_loss))
+            .max(rel(u.critic_loss, v.critic_loss));
         let phi_next = cpu.encode(s_next).unwrap();
         let lb = LatentBatch {
             phi: &x,
@@ -130,8 +136,8 @@ pub fn learner_parity_at(
         p.td_error = p.td_error.max(max_diff(&u.td_error, &v.td_error));
         p.losses = p
             .losses
-            .max((u.critic_loss - v.critic_loss).abs())
-            .max((u.actor_loss - v.actor_loss).abs());
+            .max(rel(u.critic_loss, v.critic_loss))
+            .max(rel(u.actor_loss, v.actor_loss));
         cpu.update_target();
         other.update_target();
         let (na, nb) = (cpu.networks(), other.networks());
