@@ -42,6 +42,13 @@ pub struct TrainConfig {
     pub latent_updates_per_transition: f64,
     /// Updates start once a buffer holds this many transitions (not in the paper: one minibatch).
     pub learning_starts: usize,
+    /// Environment steps (over all N environments) that act with uniform random actions in
+    /// [-1, 1]² before the actor takes over; the networks and the world model train on them as
+    /// on any other transitions. 0 (the paper) acts with the actor from the first step. Not in
+    /// the paper; CleanRL's TD3/SAC do the same (`learning_starts` random steps). Measured: the
+    /// encoder carries no state before ~2-3K autoencoder updates, and an actor that trains on a
+    /// blind critic commits to parking the hand or to a blind reflex first (docs/RESULTS.md).
+    pub random_steps: u64,
     /// Weight of r_int in the reward the critic learns, r = r_ext + w·(r_int − b) (ICAC: 1).
     pub intrinsic_weight: f32,
     /// Centre r_int by its running mean b over the last K real transitions (an exact mean for
@@ -74,6 +81,7 @@ impl Default for TrainConfig {
             ae_updates_per_transition: 1.0,
             latent_updates_per_transition: 15.0,
             learning_starts: 64,
+            random_steps: 0,
             intrinsic_weight: 1.0,
             intrinsic_centering: 0,
             checkpoint_every: 100,

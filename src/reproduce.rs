@@ -96,21 +96,23 @@ impl Preset {
     }
 
     /// Sized for this 2-core machine with `--jobs 2` (not yet timed end to end with these
-    /// settings): 3 seeds, 800 episodes per run (18 runs, 8% of the paper's 10K), and three
-    /// deviations from the paper's settings:
+    /// settings): 3 seeds, 800 episodes per run (18 runs, 8% of the paper's 10K), the paper's
+    /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
+    /// real transition, 10 local-model steps), and three deviations from the paper's settings:
+    /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
+    ///   The encoder carries no state before ~2-3K autoencoder updates, and an actor trained
+    ///   on a blind critic first commits to parking the hand (Deep ICAC) or to a blind reflex
+    ///   (LA) that short episodes then keep it from unlearning (docs/RESULTS.md);
     /// - both replay buffers scaled with the episodes (×0.08: B_pixel 4.8K, B_latent 16K), so a
     ///   buffer holds the same share of a run as in the paper. At full size neither would ever
     ///   evict here, and the critic and actor would keep training on the latents of the first,
     ///   untrained encoder (the latents in B_latent are never re-encoded: PAPER-NOTES);
-    /// - one encoder/decoder/critic update per 4 real transitions instead of 1 (the one
-    ///   expensive update: ~51 ms at batch 64); the latent actor/critic (15 per transition) and
-    ///   local-model ratios are the paper's;
     /// - r = r_ext + 0.1·r_int instead of r_ext + r_int (Algorithm 2, line 14). Eq. 7 and 8 make
-    ///   r_int ≥ 0, and scaled to [0, 1] it stays at 0.2-0.6 per step for the whole run (measured:
-    ///   docs/RESULTS.md), so it acts as a living bonus: with γ = 0.99 and the 50-step limit
-    ///   bootstrapped, staying clear of the glass is worth ≈ r_int / (1 − γ) ≈ 40, four times a
-    ///   grasp (+10, terminal), and both a grasp and a topple end that stream. At weight 0.1 it is
-    ///   worth ≈ 4: a grasp pays, a topple costs, and r_int still ranks the states to explore.
+    ///   r_int ≥ 0, and scaled to [0, 1] it stays at 0.16-0.67 per step for the whole run
+    ///   (measured: docs/RESULTS.md), so it acts as a living bonus: with γ = 0.99 and the 50-step
+    ///   limit bootstrapped, staying clear of the glass is worth ≈ r_int / (1 − γ) ≈ 16-67,
+    ///   more than a grasp (+10, terminal), and both a grasp and a topple end that stream. At
+    ///   weight 0.1 it is worth ≈ 2-7.
     ///
     /// Smoothing scales with the episodes (250 × 800 / 10K = 20).
     pub fn cpu() -> Self {
@@ -126,7 +128,7 @@ impl Preset {
             base: TrainConfig {
                 pixel_buffer: 4_800,
                 latent_buffer: 16_000,
-                ae_updates_per_transition: 0.25,
+                random_steps: 3_000,
                 intrinsic_weight: 0.1,
                 ..TrainConfig::default()
             },

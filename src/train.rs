@@ -414,18 +414,23 @@ impl Trainer {
         self.losses.latent_cv += cv as f64;
         self.losses.window_steps += 1;
 
-        // 2. a_t = clip(Ac(φ_t) + N(0, σ²)).
-        let mean = self.learner.act_mean(&phi)?;
-        let sigma = self.cfg.exploration_sigma;
-        let actions: Vec<Action> = mean
-            .iter()
-            .map(|m| {
-                std::array::from_fn(|k| {
-                    let z: f32 = self.rng.sample(StandardNormal);
-                    (m[k] + sigma * z).clamp(-1.0, 1.0)
+        // 2. a_t = clip(Ac(φ_t) + N(0, σ²)), or uniform during the first `random_steps`.
+        let actions: Vec<Action> = if self.env_steps < self.cfg.random_steps {
+            (0..n)
+                .map(|_| std::array::from_fn(|_| self.rng.random_range(-1.0..1.0)))
+                .collect()
+        } else {
+            let mean = self.learner.act_mean(&phi)?;
+            let sigma = self.cfg.exploration_sigma;
+            mean.iter()
+                .map(|m| {
+                    std::array::from_fn(|k| {
+                        let z: f32 = self.rng.sample(StandardNormal);
+                        (m[k] + sigma * z).clamp(-1.0, 1.0)
+                    })
                 })
-            })
-            .collect();
+                .collect()
+        };
 
         // 3. Physics; s_{t+1} is the new frame, or the final frame of an episode that ended.
         let mut outs: Vec<StepOutcome> = Vec::with_capacity(n);

@@ -143,3 +143,34 @@ fn resume_continues_exactly_where_the_run_stopped() {
         assert_eq!(x[..9], y[..9], "episode rows differ");
     }
 }
+
+/// `random_steps`: while it lasts the behaviour does not depend on the actor (two different
+/// initial actors give the same episodes); with 0 it does.
+#[test]
+fn random_steps_act_without_the_actor() {
+    let base = std::env::temp_dir().join(format!("lagrasp-random-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let sc = SceneSpec::embedded("nico_grasp_author").unwrap();
+    let dev = ComputeDevice::Cpu;
+    let outcomes = |random_steps: u64, actor_out_init: f32, name: &str| {
+        let mut cfg = TrainConfig {
+            episodes: 6,
+            random_steps,
+            ..small_config(3)
+        };
+        cfg.cacla.actor_out_init = actor_out_init;
+        let dir = base.join(name);
+        lagrasp::train::run(cfg, &sc, &dev, &dir, &RunOptions::default()).unwrap();
+        // (ext_return, steps) of each episode.
+        read_csv(&dir.join("metrics.csv"))
+            .into_iter()
+            .map(|r| (r[2].clone(), r[6].clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        outcomes(1_000_000, 3e-3, "random-a"),
+        outcomes(1_000_000, 0.0, "random-b")
+    );
+    assert_ne!(outcomes(0, 3e-3, "actor-a"), outcomes(0, 0.0, "actor-b"));
+    let _ = std::fs::remove_dir_all(&base);
+}
