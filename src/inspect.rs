@@ -5,6 +5,9 @@
 //! across the states, and how much the critic's V(φ) and the actor's mean action vary with them.
 //! An encoder whose φ is the same for every frame leaves the critic and actor blind: V and
 //! Ac are then constants, and CACLA can only reinforce whatever the policy already does.
+//!
+//! It measures on the CPU twin of the networks (the same maths on every device, tested), in
+//! one encoding pass.
 
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
@@ -12,7 +15,7 @@ use rand_pcg::Pcg64;
 use serde::Serialize;
 
 use crate::agent::cacla::{CaclaConfig, Learner};
-use crate::agent::cpu_learner::{CpuLearner, EncoderActivity};
+use crate::agent::cpu_learner::CpuLearner;
 use crate::gpu::ComputeDevice;
 use crate::render::Renderer;
 use crate::scene::SceneSpec;
@@ -23,9 +26,11 @@ use crate::train::latent_health;
 #[derive(Clone, Debug, Serialize)]
 pub struct Inspection {
     pub frames: usize,
-    /// Live shares per encoder layer and φ's spread ([`CpuLearner::encoder_activity`]).
-    pub encoder: EncoderActivity,
-    /// φ's spread relative to its mean magnitude ([`latent_health`]).
+    /// Shares of live channels of conv 1-3 ([`CpuLearner::encoder_activity`]).
+    pub conv_live: [f32; 3],
+    /// φ's live share, spread and relative spread over the frames ([`latent_health`]).
+    pub latent_live: f32,
+    pub latent_spread: f32,
     pub latent_cv: f32,
     pub value_mean: f32,
     pub value_std: f32,
@@ -61,15 +66,17 @@ pub fn inspect(
     }
     let cpu = CpuLearner::new(CaclaConfig::default(), learner.networks())?;
     let encoder = cpu.encoder_activity(&frames);
-    let phi = learner.encode(&frames)?;
-    let (_, _, latent_cv) = latent_health(&phi);
-    let (value_mean, value_std) = mean_std(&learner.value(&phi)?);
-    let acts = learner.act_mean(&phi)?;
+    let phi = &encoder.phi;
+    let (latent_live, latent_spread, latent_cv) = latent_health(phi);
+    let (value_mean, value_std) = mean_std(&cpu.value(phi));
+    let acts = cpu.act_mean(phi);
     let dims: [(f32, f32); 2] =
         std::array::from_fn(|k| mean_std(&acts.iter().map(|a| a[k]).collect::<Vec<_>>()));
     Ok(Inspection {
         frames: phi.len(),
-        encoder,
+        conv_live: encoder.conv_live,
+        latent_live,
+        latent_spread,
         latent_cv,
         value_mean,
         value_std,

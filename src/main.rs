@@ -112,9 +112,7 @@ enum Cmd {
     Inspect {
         #[command(flatten)]
         common: Common,
-        #[command(flatten)]
-        device: DeviceArgs,
-        /// The run folder (its policy.bin).
+        /// The run folder (its policy.bin; measured on the CPU twin of its networks).
         #[arg(long)]
         run: PathBuf,
         /// Environments rendered at each step.
@@ -464,20 +462,18 @@ fn main() -> Result<()> {
         }
         Cmd::Inspect {
             common,
-            device,
             run,
             envs,
             steps,
             json,
         } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
-            let dev = device.resolve()?;
-            let learner = lagrasp::train::load_policy(&run, &dev)?;
+            let learner = lagrasp::train::load_policy(&run, &ComputeDevice::Cpu)?;
             let i = lagrasp::inspect::inspect(&learner, &scene, envs, steps, common.seed)?;
             if json {
                 println!("{}", serde_json::to_string(&i)?);
             } else {
-                let [c1, c2, c3, phi] = i.encoder.live;
+                let [c1, c2, c3] = i.conv_live;
                 println!(
                     "{} frames: live conv1 {:.0}%, conv2 {:.0}%, conv3 {:.0}%, φ {:.0}% of units; \
                      φ spread {:.3e} (relative {:.3e}); V {:.3} ± {:.3e}; Ac [{:.3} ± {:.3e}, {:.3} ± {:.3e}]",
@@ -485,8 +481,8 @@ fn main() -> Result<()> {
                     100.0 * c1,
                     100.0 * c2,
                     100.0 * c3,
-                    100.0 * phi,
-                    i.encoder.latent_spread,
+                    100.0 * i.latent_live,
+                    i.latent_spread,
                     i.latent_cv,
                     i.value_mean,
                     i.value_std,

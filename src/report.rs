@@ -131,7 +131,7 @@ fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
             .position(|h| *h == name)
             .with_context(|| format!("{} has no `{name}` column", path.display()))
     };
-    let cols = [
+    let c = [
         "episode",
         "ext_return",
         "success",
@@ -141,11 +141,9 @@ fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
         "imagined",
         "itm_nodes",
     ]
-    .map(col);
-    let mut c = [0usize; 8];
-    for (k, r) in cols.into_iter().enumerate() {
-        c[k] = r?;
-    }
+    .map(col)
+    .into_iter()
+    .collect::<Result<Vec<usize>>>()?;
     let mut rows = Vec::new();
     for (i, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();

@@ -8,7 +8,7 @@
 //! at once. The preset names its scene (the reproduction's is `scenes/nico_grasp_author.toml`,
 //! embedded), which `--scene FILE` may replace; the scene is saved as `DIR/scene.toml`, and a
 //! later call on the same folder with another scene is refused. Afterwards [`crate::report`]
-//! writes `table1.md`, `fig4.png` and `fig5.png` from the finished runs.
+//! writes `table1.md`, `runs.md`, `fig4.png` and `fig5.png` from the finished runs.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};

@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 
 /// The embedded default scene.
 pub const DEFAULT_SCENE_TOML: &str = include_str!("../scenes/nico_grasp.toml");
-/// The name the embedded scene reports in errors and logs.
+/// The name the embedded default scene reports in errors and logs (as [`SceneSpec::embedded`]
+/// names it).
 pub const DEFAULT_SCENE_NAME: &str = "scenes/nico_grasp.toml (embedded)";
 
 /// The scenes built into the binary, by name: the default, and the reproduction's (the default
@@ -190,8 +191,7 @@ impl SceneSpec {
     /// The embedded default scene (`scenes/nico_grasp.toml`).
     pub fn default_scene() -> Self {
         // The embedded file is validated by a unit test, so this cannot fail at run time.
-        Self::from_toml_str(DEFAULT_SCENE_TOML, DEFAULT_SCENE_NAME)
-            .expect("the embedded default scene is valid (tested)")
+        Self::embedded("nico_grasp").expect("the embedded default scene is valid (tested)")
     }
 
     /// Loads and validates a scene file.

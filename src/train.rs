@@ -56,7 +56,6 @@ pub struct EpisodeRow {
     pub wall_s: f64,
 }
 
-/// Per-environment running totals of the current episode.
 /// The running mean b of r_int over the last K real transitions
 /// ([`TrainConfig::intrinsic_centering`]).
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
@@ -82,6 +81,7 @@ impl IntrinsicBaseline {
     }
 }
 
+/// Per-environment running totals of the current episode.
 #[derive(Clone, Default, serde::Serialize, serde::Deserialize)]
 struct Running {
     int_return: f32,

@@ -5,18 +5,30 @@
 use std::path::Path;
 use std::process::Command;
 
-fn lagrasp(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_lagrasp"))
         .args(args)
         .env("LAGRASP_DEVICE", "cpu")
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// `lagrasp ARGS`, which must succeed: its stdout.
+fn lagrasp(args: &[&str]) -> String {
+    let out = run(args);
     assert!(
         out.status.success(),
         "lagrasp {args:?} failed:\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// `lagrasp ARGS`, which must fail: its stderr.
+fn lagrasp_fails(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(!out.status.success(), "lagrasp {args:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
 /// `lagrasp reproduce --preset smoke --out DIR --json`, its summary.
@@ -81,21 +93,15 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     let saved = std::fs::read_to_string(dir.join("scene.toml")).unwrap();
     assert!(saved.contains("limits_deg = [-30.0, 30.0]"), "{saved}");
     let default_scene = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/nico_grasp.toml");
-    let out = Command::new(env!("CARGO_BIN_EXE_lagrasp"))
-        .args([
-            "reproduce",
-            "--preset",
-            "smoke",
-            "--out",
-            d,
-            "--scene",
-            default_scene,
-        ])
-        .env("LAGRASP_DEVICE", "cpu")
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = lagrasp_fails(&[
+        "reproduce",
+        "--preset",
+        "smoke",
+        "--out",
+        d,
+        "--scene",
+        default_scene,
+    ]);
     assert!(
         err.contains("another scene") && err.contains("scene.toml"),
         "{err}"
@@ -115,11 +121,7 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     // A folder without finished runs is a clear error.
     let empty = dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_lagrasp"))
-        .args(["report", empty.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("no finished runs"));
+    let err = lagrasp_fails(&["report", empty.to_str().unwrap()]);
+    assert!(err.contains("no finished runs"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

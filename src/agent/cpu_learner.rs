@@ -115,16 +115,16 @@ fn ten<'a>(v: &'a [f32], off: &[usize], i: usize) -> &'a [f32] {
     &v[off[i]..off[i + 1]]
 }
 
-/// The three networks as flat vectors: what both learners can export and import.
-/// [`CpuLearner::encoder_activity`]: shares of live units per encoder layer, and φ's spread.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+/// [`CpuLearner::encoder_activity`]: which conv channels are alive, and the latents.
+#[derive(Clone, Debug, PartialEq)]
 pub struct EncoderActivity {
-    /// conv 1, conv 2, conv 3 (channels alive anywhere), φ (units alive for some frame).
-    pub live: [f32; 4],
-    /// Mean over φ's units of the standard deviation across the frames.
-    pub latent_spread: f32,
+    /// Shares of the channels of conv 1, 2 and 3 that are > 0 somewhere in some frame.
+    pub conv_live: [f32; 3],
+    /// φ = f(s) of each frame.
+    pub phi: Vec<[f32; LATENT]>,
 }
 
+/// The three networks as flat vectors: what both learners can export and import.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Networks {
     /// (f, g, V): [`NET_SIZES`].
@@ -787,10 +787,10 @@ impl CpuLearner {
         chunks.concat()
     }
 
-    /// How alive the encoder is on `frames`: per layer (conv 1-3, then φ), the share of its
-    /// units (channels for conv layers) that are > 0 somewhere in some frame, and the mean over
-    /// φ's 16 units of their standard deviation across the frames. A unit at 0 for every input
-    /// gets no gradient through its ReLU and stays dead; a φ with no spread carries no state.
+    /// How alive the encoder is on `frames`, in one encoding pass: the share of each conv
+    /// layer's channels that are > 0 somewhere in some frame (a channel at 0 for every input
+    /// gets no gradient through its ReLU and stays dead), and φ of each frame (for
+    /// [`crate::train::latent_health`]).
     pub fn encoder_activity(&self, frames: &[u8]) -> EncoderActivity {
         let (simd, net) = (self.simd, &self.nets.net);
         let mut wk = EncWork::new();
@@ -798,9 +798,8 @@ impl CpuLearner {
             vec![false; E1.c_out],
             vec![false; E2.c_out],
             vec![false; E3.c_out],
-            vec![false; LATENT],
         ];
-        let mut phis = Vec::new();
+        let mut phi = Vec::with_capacity(frames.len() / FRAME_LEN);
         for f in frames.chunks_exact(FRAME_LEN) {
             encoder(simd, net, f, &mut wk);
             for (layer, h) in [&wk.h1, &wk.h2, &wk.h3].into_iter().enumerate() {
@@ -808,28 +807,12 @@ impl CpuLearner {
                     *a |= h[c * PLANE..(c + 1) * PLANE].iter().any(|&x| x > 0.0);
                 }
             }
-            for (a, &x) in alive[3].iter_mut().zip(&wk.phi) {
-                *a |= x > 0.0;
-            }
-            phis.push(wk.phi);
+            phi.push(wk.phi);
         }
-        let n = phis.len().max(1) as f32;
-        let spread = (0..LATENT)
-            .map(|k| {
-                let m = phis.iter().map(|p| p[k]).sum::<f32>() / n;
-                (phis.iter().map(|p| (p[k] - m).powi(2)).sum::<f32>() / n).sqrt()
-            })
-            .sum::<f32>()
-            / LATENT as f32;
-        let share = |v: &Vec<bool>| v.iter().filter(|&&a| a).count() as f32 / v.len() as f32;
+        let share = |v: &[bool]| v.iter().filter(|&&a| a).count() as f32 / v.len() as f32;
         EncoderActivity {
-            live: [
-                share(&alive[0]),
-                share(&alive[1]),
-                share(&alive[2]),
-                share(&alive[3]),
-            ],
-            latent_spread: spread,
+            conv_live: alive.each_ref().map(|v| share(v)),
+            phi,
         }
     }
 
