@@ -178,15 +178,17 @@ enum Cmd {
         /// Master seed (overrides the config).
         #[arg(long)]
         seed: Option<u64>,
+        /// Scene file (TOML); the embedded scenes/nico_grasp.toml when absent, or with
+        /// `--resume` the run's own DIR/scene.toml.
         #[arg(long)]
         scene: Option<PathBuf>,
         #[command(flatten)]
         device: DeviceArgs,
-        /// Run directory: config.toml, metrics.csv, losses.csv, checkpoint.bin.
+        /// Run directory: config.toml, scene.toml, metrics.csv, losses.csv, checkpoint.bin.
         #[arg(long, default_value = "runs/latest")]
         out: PathBuf,
-        /// Continue the run in DIR from its last checkpoint (its config.toml; `--episodes` may
-        /// raise the target).
+        /// Continue the run in DIR from its last checkpoint (its config.toml and scene.toml;
+        /// `--episodes` may raise the target).
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "variant", "envs", "seed", "out"])]
         resume: Option<PathBuf>,
         /// Print the summary as one JSON object.
@@ -372,7 +374,13 @@ fn main() -> Result<()> {
                 cfg.seed = s;
             }
             cfg.validate().context("invalid command-line overrides")?;
-            let scene = SceneSpec::load_or_default(scene.as_deref())?;
+            // A resumed run continues on the scene it saved, unless --scene names one (which
+            // `train::run` checks against it).
+            let saved = resume
+                .as_ref()
+                .map(|d| d.join(lagrasp::train::SCENE_FILE))
+                .filter(|p| p.exists());
+            let scene = SceneSpec::load_or_default(scene.as_deref().or(saved.as_deref()))?;
             let dev = device.resolve()?;
             eprintln!(
                 "train{}: variant {:?}, {} episodes, {} envs, seed {}, device {}, out {}",

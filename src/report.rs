@@ -37,6 +37,19 @@ pub struct Run {
     /// ext_return of each episode.
     pub returns: Vec<f64>,
     pub episodes: Vec<Episode>,
+    /// The learner at the end (the last row of `losses.csv`), when the run logged it.
+    pub end: Option<LearnerEnd>,
+}
+
+/// The last `losses.csv` row's signs of a learner that went blind or diverged.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LearnerEnd {
+    /// `latent_cv`: φ's spread across the batch relative to its mean magnitude (≈ 0: every
+    /// frame maps to one latent, the encoder is blind).
+    pub latent_cv: f64,
+    /// `latent_critic_loss`: the critic's TD loss on B_latent (it grows without bound when the
+    /// critic diverges on imagined transitions).
+    pub latent_critic_loss: f64,
 }
 
 /// The `metrics.csv` columns of one episode that the per-run table reads.
@@ -84,11 +97,13 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
             returns.len(),
             cfg.episodes
         );
+        let end = read_learner_end(&dir.join("losses.csv"));
         runs.push(Run {
             dir,
             cfg,
             returns,
             episodes,
+            end,
         });
     }
     // One run per (variant, D_max, seed), and one episode count per (variant, D_max): folders
@@ -164,6 +179,22 @@ fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
     }
     rows.sort_by_key(|r| r.0);
     Ok(rows.into_iter().map(|r| (r.1, r.2)).unzip())
+}
+
+/// [`LearnerEnd`] from the last row of a `losses.csv` that has both columns filled; `None` when
+/// the file, a column or a value is missing (runs of older versions, or too short to log).
+fn read_learner_end(path: &Path) -> Option<LearnerEnd> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next()?.split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let (cv, lc) = (col("latent_cv")?, col("latent_critic_loss")?);
+    let last: Vec<&str> = lines.rfind(|l| !l.is_empty())?.split(',').collect();
+    let value = |k: usize| last.get(k).and_then(|v| v.parse::<f64>().ok());
+    Some(LearnerEnd {
+        latent_cv: value(cv)?,
+        latent_critic_loss: value(lc)?,
+    })
 }
 
 /// Mean and sample standard deviation (0 for one value).
@@ -313,13 +344,14 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
 
 /// One row per run, sorted by (variant, D_max, seed): its learning speed and convergence (the
 /// figures Table I averages), and over the last `window` episodes the success and topple rates,
-/// the mean episode length, r_int per real step, imagined transitions per real step, and the
-/// ITM's nodes at the end.
+/// the mean episode length, r_int per real step, imagined transitions per real step, the ITM's
+/// nodes at the end, and the learner's [`LearnerEnd`] (— when not logged).
 pub fn runs_table(runs: &[Run], window: usize) -> String {
     let mut t = format!(
         "| run | learning speed | convergence | last {window}: success | topple | steps per \
-         episode | r_int per step | imagined per step | ITM nodes at the end |\n\
-         |---|---|---|---|---|---|---|---|---|\n"
+         episode | r_int per step | imagined per step | ITM nodes at the end | φ spread \
+         (latent_cv) at the end | latent critic loss at the end |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
         for r in group {
@@ -332,8 +364,14 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                 |f: fn(&Episode) -> f64| last.iter().map(f).sum::<f64>() / steps.max(1.0);
             let share =
                 |f: fn(&Episode) -> bool| 100.0 * last.iter().filter(|e| f(e)).count() as f64 / k;
+            let (cv, lc) = r.end.map_or(("—".into(), "—".into()), |e| {
+                (
+                    format!("{:.2e}", e.latent_cv),
+                    format!("{:.3}", e.latent_critic_loss),
+                )
+            });
             t.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} |\n",
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} | {cv} | {lc} |\n",
                 r.dir.file_name().map_or_else(
                     || r.dir.display().to_string(),
                     |f| f.to_string_lossy().into_owned()
@@ -509,12 +547,49 @@ mod tests {
                 ep(true, false, 4.0),
                 ep(false, true, 6.0),
             ],
+            end: Some(LearnerEnd {
+                latent_cv: 0.0123,
+                latent_critic_loss: 697.25,
+            }),
         };
-        let t = runs_table(&[run], 2);
-        let row = t.lines().nth(2).unwrap();
+        let unlogged = Run {
+            dir: PathBuf::from("runs/la-d7-s2"),
+            end: None,
+            ..run.clone()
+        };
+        let t = runs_table(&[run, unlogged], 2);
+        let rows: Vec<&str> = t.lines().skip(2).collect();
         assert_eq!(
-            row,
-            "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 |"
+            rows,
+            [
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | 1.23e-2 | 697.250 |",
+                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | — | — |",
+            ]
         );
+    }
+
+    /// The learner's end comes from the last row of `losses.csv` (its first rows may have empty
+    /// fields); a file without the columns gives `None`.
+    #[test]
+    fn learner_end_reads_the_last_losses_row() {
+        let dir = std::env::temp_dir().join(format!("lagrasp-report-end-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("losses.csv");
+        std::fs::write(
+            &path,
+            "env_steps,rec_loss,latent_critic_loss,latent_cv\n8,,0.5,0.02\n16,3.0,7.5,1e-9\n",
+        )
+        .unwrap();
+        assert_eq!(
+            read_learner_end(&path),
+            Some(LearnerEnd {
+                latent_cv: 1e-9,
+                latent_critic_loss: 7.5
+            })
+        );
+        std::fs::write(&path, "env_steps,rec_loss\n8,1.0\n").unwrap();
+        assert_eq!(read_learner_end(&path), None);
+        assert_eq!(read_learner_end(&dir.join("absent.csv")), None);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

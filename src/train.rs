@@ -192,6 +192,9 @@ pub struct Trainer {
 
 /// The checkpoint file of a run directory.
 pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
+/// The scene a run directory's run was trained on (written when the run starts; a resume on
+/// another scene is refused).
+pub const SCENE_FILE: &str = "scene.toml";
 /// Its kind in the checkpoint container (`crate::checkpoint`).
 const CHECKPOINT_KIND: &str = "trainer";
 
@@ -763,7 +766,8 @@ pub struct RunOptions {
 }
 
 /// Runs a whole training job into `out` (or continues it with `opts.resume`), checkpointing
-/// every `checkpoint_every` episodes and at the end.
+/// every `checkpoint_every` episodes and at the end. A new run saves `scene` as
+/// `out/scene.toml`; a resume checks `scene` against it (runs of older versions have none).
 pub fn run(
     cfg: TrainConfig,
     scene: &SceneSpec,
@@ -772,12 +776,24 @@ pub fn run(
     opts: &RunOptions,
 ) -> Result<TrainSummary> {
     let ckpt = out.join(CHECKPOINT_FILE);
+    let saved_scene = out.join(SCENE_FILE);
+    if opts.resume && saved_scene.exists() {
+        let old = SceneSpec::load(&saved_scene)?;
+        anyhow::ensure!(
+            &old == scene,
+            "{} was trained on another scene (saved in {}); resume it without --scene, or \
+             with that file",
+            out.display(),
+            saved_scene.display()
+        );
+    }
     let (mut t, mut files) = if opts.resume {
         let t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
         let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows)?;
         (t, files)
     } else {
         let files = RunFiles::create(out, &cfg)?;
+        crate::checkpoint::write_atomic(&saved_scene, toml::to_string(scene)?.as_bytes())?;
         (Trainer::new(cfg, scene, device)?, files)
     };
     let bar = if opts.progress {

@@ -131,6 +131,15 @@ fn resume_continues_exactly_where_the_run_stopped() {
         resume: true,
         ..Default::default()
     };
+    // The run saved its scene; resuming it on another is refused, naming the saved file.
+    assert_eq!(
+        SceneSpec::load(&b.join(lagrasp::train::SCENE_FILE)).unwrap(),
+        sc
+    );
+    let other = SceneSpec::embedded("nico_grasp_author").unwrap();
+    assert_ne!(other, sc);
+    let err = lagrasp::train::run(cfg.clone(), &other, &dev, &b, &resumed).unwrap_err();
+    assert!(format!("{err:#}").contains("scene.toml"), "{err:#}");
     lagrasp::train::run(cfg, &sc, &dev, &b, &resumed).unwrap();
     let (ra, rb) = (
         read_csv(&a.join("metrics.csv")),
