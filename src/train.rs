@@ -640,6 +640,50 @@ impl Trainer {
     }
 }
 
+/// One `metrics.csv` row.
+fn metrics_line(r: &EpisodeRow) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{},{},{:.3}",
+        r.episode,
+        r.env,
+        r.ext_return,
+        r.int_return,
+        r.success as u8,
+        r.toppled as u8,
+        r.steps,
+        r.imagined,
+        r.itm_nodes,
+        r.wall_s
+    )
+}
+
+/// The `metrics.csv` rows (no header) of episodes that ended in a run's last lockstep past its
+/// target. They are not in `metrics.csv`, whose rows are the target's episodes; a resume that
+/// raises the target logs those below the new one first.
+pub const BEYOND_FILE: &str = "beyond.csv";
+
+/// The rows of `dir`'s [`BEYOND_FILE`] (none when absent), each with its episode index.
+fn read_beyond(dir: &Path) -> Result<Vec<(usize, String)>> {
+    let p = dir.join(BEYOND_FILE);
+    if !p.exists() {
+        return Ok(Vec::new());
+    }
+    let text =
+        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    text.lines()
+        .filter(|l| !l.is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            let e = l
+                .split(',')
+                .next()
+                .and_then(|f| f.parse().ok())
+                .with_context(|| format!("{} line {}: no episode index", p.display(), i + 1))?;
+            Ok((e, l.to_string()))
+        })
+        .collect()
+}
+
 /// CSV writers of a run directory.
 pub struct RunFiles {
     pub dir: PathBuf,
@@ -705,20 +749,13 @@ impl RunFiles {
     }
 
     pub fn episode(&mut self, r: &EpisodeRow) -> Result<()> {
-        writeln!(
-            self.metrics,
-            "{},{},{},{},{},{},{},{},{},{:.3}",
-            r.episode,
-            r.env,
-            r.ext_return,
-            r.int_return,
-            r.success as u8,
-            r.toppled as u8,
-            r.steps,
-            r.imagined,
-            r.itm_nodes,
-            r.wall_s
-        )?;
+        writeln!(self.metrics, "{}", metrics_line(r))?;
+        Ok(())
+    }
+
+    /// A `metrics.csv` row kept from an earlier call (see [`BEYOND_FILE`]).
+    fn episode_line(&mut self, line: &str) -> Result<()> {
+        writeln!(self.metrics, "{line}")?;
         Ok(())
     }
 
@@ -794,6 +831,12 @@ pub fn run(
     } else {
         let files = RunFiles::create(out, &cfg)?;
         crate::checkpoint::write_atomic(&saved_scene, toml::to_string(scene)?.as_bytes())?;
+        // A new run in a reused directory must not inherit an older run's rows.
+        let stale = out.join(BEYOND_FILE);
+        if stale.exists() {
+            std::fs::remove_file(&stale)
+                .with_context(|| format!("cannot remove {}", stale.display()))?;
+        }
         (Trainer::new(cfg, scene, device)?, files)
     };
     let bar = if opts.progress {
@@ -807,6 +850,33 @@ pub fn run(
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // Episodes past an earlier target that a finished call ended: on resume, log those below
+    // the target now (they follow the logged rows; those already logged after the file was
+    // written are skipped), keep the rest for a later raise. The file changes only when a call
+    // finishes, so a kill in between loses nothing.
+    let prior = if opts.resume {
+        read_beyond(out)?
+    } else {
+        Vec::new()
+    };
+    let mut beyond: Vec<(usize, String)> = Vec::new();
+    for (e, line) in prior {
+        if (e as u64) < t.metrics_rows {
+            continue;
+        }
+        if e < t.cfg.episodes {
+            anyhow::ensure!(
+                e as u64 == t.metrics_rows,
+                "{}: episode {e} follows {} logged rows",
+                out.join(BEYOND_FILE).display(),
+                t.metrics_rows
+            );
+            files.episode_line(&line)?;
+            t.metrics_rows += 1;
+        } else {
+            beyond.push((e, line));
+        }
+    }
     let every = t.cfg.checkpoint_every;
     let mut next_ckpt = (t.episodes / every + 1) * every;
     let mut recent: Vec<bool> = Vec::new();
@@ -814,6 +884,7 @@ pub fn run(
         let rows = t.step()?;
         for r in &rows {
             if r.episode >= t.cfg.episodes {
+                beyond.push((r.episode, metrics_line(r)));
                 continue;
             }
             files.episode(r)?;
@@ -847,6 +918,17 @@ pub fn run(
     bar.finish();
     files.flush()?;
     t.save(&ckpt)?;
+    let beyond_path = out.join(BEYOND_FILE);
+    if beyond.is_empty() {
+        if beyond_path.exists() {
+            std::fs::remove_file(&beyond_path)
+                .with_context(|| format!("cannot remove {}", beyond_path.display()))?;
+        }
+    } else {
+        beyond.sort_by_key(|b| b.0);
+        let text: String = beyond.iter().map(|b| format!("{}\n", b.1)).collect();
+        crate::checkpoint::write_atomic(&beyond_path, text.as_bytes())?;
+    }
     summary(&t, out)
 }
 

@@ -183,3 +183,46 @@ fn random_steps_act_without_the_actor() {
     assert_ne!(outcomes(0, 3e-3, "actor-a"), outcomes(0, 0.0, "actor-b"));
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// Raising the target of a finished run (`--resume DIR --episodes N`) logs the episodes that
+/// ended past the first target, in its last lockstep, from `beyond.csv`: every episode index
+/// appears once, and those rows are the ones the first call ended.
+#[test]
+fn raising_a_finished_runs_target_loses_no_episode() {
+    let dir = std::env::temp_dir().join(format!("lagrasp-raise-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (sc, dev) = (SceneSpec::default_scene(), ComputeDevice::Cpu);
+    let cfg = TrainConfig {
+        episodes: 7,
+        envs: 8,
+        ..small_config(3)
+    };
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &RunOptions::default()).unwrap();
+    let first = read_csv(&dir.join("metrics.csv"));
+    assert_eq!(first.len(), 7);
+    // This seed's last lockstep ends more episodes than the target needs: the path under test.
+    let beyond: Vec<Vec<String>> = std::fs::read_to_string(dir.join(lagrasp::train::BEYOND_FILE))
+        .unwrap()
+        .lines()
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    assert!(!beyond.is_empty());
+    assert_eq!(beyond[0][0], "7");
+    let resumed = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    let raised = TrainConfig {
+        episodes: 14,
+        ..cfg
+    };
+    lagrasp::train::run(raised, &sc, &dev, &dir, &resumed).unwrap();
+    let rows = read_csv(&dir.join("metrics.csv"));
+    assert_eq!(rows.len(), 14);
+    assert_eq!(rows[..7], first[..]);
+    assert_eq!(rows[7..7 + beyond.len()], beyond[..]);
+    let mut episodes: Vec<usize> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
+    episodes.sort();
+    assert_eq!(episodes, (0..14).collect::<Vec<_>>());
+    let _ = std::fs::remove_dir_all(&dir);
+}
