@@ -93,6 +93,17 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     write_atomic_with(path, |w| Ok(w.write_all(bytes)?))
 }
 
+/// Removes the file at `path` if there is one.
+pub fn remove_if_exists(path: impl AsRef<Path>) -> Result<()> {
+    let path = path.as_ref();
+    match fs::remove_file(path) {
+        Err(e) if e.kind() != io::ErrorKind::NotFound => {
+            Err(e).with_context(|| format!("cannot remove {}", path.display()))
+        }
+        _ => Ok(()),
+    }
+}
+
 /// [`write_atomic`] with the content streamed by `write` (buffered) into the temp file. If
 /// `write` or any later step fails, the temp file is removed and `path` is left as it was.
 pub fn write_atomic_with(
@@ -405,6 +416,17 @@ mod tests {
             }
             Err(S::Error::custom("disk full (simulated)"))
         }
+    }
+
+    #[test]
+    fn remove_if_exists_removes_a_file_and_accepts_none() {
+        let d = dir("remove");
+        let p = d.join("f.csv");
+        fs::write(&p, b"x").unwrap();
+        remove_if_exists(&p).unwrap();
+        assert!(!p.exists());
+        remove_if_exists(&p).unwrap();
+        assert!(remove_if_exists(&d).is_err(), "a directory is not a file");
     }
 
     #[test]

@@ -280,19 +280,14 @@ pub fn reproduce(
             preset.episodes
         );
     }
-    let saved_scene = out.join("scene.toml");
-    if saved_scene.exists() {
-        let old = SceneSpec::load(&saved_scene)?;
-        anyhow::ensure!(
-            &old == scene,
-            "{} holds runs of another scene (saved in {}); pass that file as --scene, or use \
-             another --out",
-            out.display(),
-            saved_scene.display()
-        );
-    }
+    let saved_scene = out.join(crate::train::SCENE_FILE);
+    scene.ensure_saved_matches(
+        &saved_scene,
+        out,
+        "pass that file as --scene, or use another --out",
+    )?;
     crate::checkpoint::write_atomic(&saved, toml::to_string(&preset)?.as_bytes())?;
-    crate::checkpoint::write_atomic(&saved_scene, toml::to_string(scene)?.as_bytes())?;
+    scene.save(&saved_scene)?;
 
     let t0 = std::time::Instant::now();
     let specs = preset.runs();

@@ -201,6 +201,24 @@ impl SceneSpec {
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
+    /// Saves this scene at `path` (atomically): a run folder's record of what it ran.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        crate::checkpoint::write_atomic(path, toml::to_string(self)?.as_bytes())
+    }
+
+    /// Refuses to add runs of this scene to `folder` when the scene saved at `path` differs
+    /// (nothing saved yet: accepted); `hint` says what to do instead.
+    pub fn ensure_saved_matches(&self, path: &Path, folder: &Path, hint: &str) -> Result<()> {
+        if path.exists() && &Self::load(path)? != self {
+            bail!(
+                "{} holds runs of another scene (saved in {}); {hint}",
+                folder.display(),
+                path.display()
+            );
+        }
+        Ok(())
+    }
+
     /// The embedded default, or the file at `path` when one is given.
     pub fn load_or_default(path: Option<&Path>) -> Result<Self> {
         match path {

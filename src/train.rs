@@ -814,15 +814,12 @@ pub fn run(
 ) -> Result<TrainSummary> {
     let ckpt = out.join(CHECKPOINT_FILE);
     let saved_scene = out.join(SCENE_FILE);
-    if opts.resume && saved_scene.exists() {
-        let old = SceneSpec::load(&saved_scene)?;
-        anyhow::ensure!(
-            &old == scene,
-            "{} was trained on another scene (saved in {}); resume it without --scene, or \
-             with that file",
-            out.display(),
-            saved_scene.display()
-        );
+    if opts.resume {
+        scene.ensure_saved_matches(
+            &saved_scene,
+            out,
+            "resume it without --scene, or with that file",
+        )?;
     }
     let (mut t, mut files) = if opts.resume {
         let t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
@@ -830,13 +827,9 @@ pub fn run(
         (t, files)
     } else {
         let files = RunFiles::create(out, &cfg)?;
-        crate::checkpoint::write_atomic(&saved_scene, toml::to_string(scene)?.as_bytes())?;
+        scene.save(&saved_scene)?;
         // A new run in a reused directory must not inherit an older run's rows.
-        let stale = out.join(BEYOND_FILE);
-        if stale.exists() {
-            std::fs::remove_file(&stale)
-                .with_context(|| format!("cannot remove {}", stale.display()))?;
-        }
+        crate::checkpoint::remove_if_exists(out.join(BEYOND_FILE))?;
         (Trainer::new(cfg, scene, device)?, files)
     };
     let bar = if opts.progress {
@@ -920,10 +913,7 @@ pub fn run(
     t.save(&ckpt)?;
     let beyond_path = out.join(BEYOND_FILE);
     if beyond.is_empty() {
-        if beyond_path.exists() {
-            std::fs::remove_file(&beyond_path)
-                .with_context(|| format!("cannot remove {}", beyond_path.display()))?;
-        }
+        crate::checkpoint::remove_if_exists(&beyond_path)?;
     } else {
         beyond.sort_by_key(|b| b.0);
         let text: String = beyond.iter().map(|b| format!("{}\n", b.1)).collect();
