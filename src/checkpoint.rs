@@ -48,8 +48,11 @@ use serde::Serialize;
 pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
 /// The container and payload layout this build writes and reads. Version 2: the learner's
 /// config gained `actor_out_init` and `rec_reduction`, and the trainer's loss sums their window
-/// (files of version 1 are refused by name, not misread).
-pub const FORMAT_VERSION: u32 = 2;
+/// (files of version 1 are refused by name, not misread). Version 3: the trainer's state split
+/// its RNG into an action stream and a replay stream, and its config gained the greedy
+/// evaluation's fields; a kind whose payload did not change may still read older files
+/// ([`load_since`]).
+pub const FORMAT_VERSION: u32 = 3;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.
@@ -207,7 +210,13 @@ fn encode<W: Write + Seek, T: Serialize + ?Sized>(w: &mut W, kind: &str, value: 
 }
 
 /// Checks the header and CRC of a container of `total` bytes in `r`, then decodes its payload.
-fn decode<R: Read + Seek, T: DeserializeOwned>(r: &mut R, total: u64, kind: &str) -> Result<T> {
+/// Accepts format versions `oldest..=FORMAT_VERSION`.
+fn decode<R: Read + Seek, T: DeserializeOwned>(
+    r: &mut R,
+    total: u64,
+    kind: &str,
+    oldest: u32,
+) -> Result<T> {
     let want = kind_bytes(kind)?;
     ensure!(
         total >= HEADER_LEN as u64,
@@ -222,10 +231,15 @@ fn decode<R: Read + Seek, T: DeserializeOwned>(r: &mut R, total: u64, kind: &str
         String::from_utf8_lossy(&MAGIC)
     );
     let version = u32::from_le_bytes(h[8..12].try_into()?);
+    let reads = if oldest == FORMAT_VERSION {
+        format!("version {FORMAT_VERSION}")
+    } else {
+        format!("versions {oldest}-{FORMAT_VERSION}")
+    };
     ensure!(
-        version == FORMAT_VERSION,
-        "checkpoint format version {version}; this build reads version {FORMAT_VERSION} (written by \
-         another lagrasp build: retrain, or load it with the build that wrote it)"
+        (oldest..=FORMAT_VERSION).contains(&version),
+        "checkpoint format version {version}; this build reads {reads} of a `{kind}` file \
+         (written by another lagrasp build: retrain, or load it with the build that wrote it)"
     );
     if h[12..28] != want {
         let got = String::from_utf8_lossy(&h[12..28]);
@@ -280,10 +294,16 @@ pub fn save<T: Serialize + ?Sized>(path: &Path, kind: &str, value: &T) -> Result
 
 /// Loads a checkpoint of `kind` from `path`; every error names the file.
 pub fn load<T: DeserializeOwned>(path: &Path, kind: &str) -> Result<T> {
+    load_since(path, kind, FORMAT_VERSION)
+}
+
+/// [`load`] for a kind whose payload has not changed since format version `oldest`: it also
+/// reads files of versions `oldest..FORMAT_VERSION`.
+pub fn load_since<T: DeserializeOwned>(path: &Path, kind: &str, oldest: u32) -> Result<T> {
     let res = (|| -> Result<T> {
         let mut f = OpenOptions::new().read(true).open(path)?;
         let total = f.metadata()?.len();
-        decode(&mut f, total, kind)
+        decode(&mut f, total, kind, oldest)
     })();
     res.with_context(|| format!("cannot load checkpoint {}", path.display()))
 }
@@ -297,7 +317,12 @@ pub fn to_bytes<T: Serialize + ?Sized>(kind: &str, value: &T) -> Result<Vec<u8>>
 
 /// The value of a checkpoint of `kind` given as bytes.
 pub fn from_bytes<T: DeserializeOwned>(kind: &str, bytes: &[u8]) -> Result<T> {
-    decode(&mut Cursor::new(bytes), bytes.len() as u64, kind)
+    decode(
+        &mut Cursor::new(bytes),
+        bytes.len() as u64,
+        kind,
+        FORMAT_VERSION,
+    )
 }
 
 #[cfg(test)]
@@ -388,7 +413,7 @@ mod tests {
                     b[8..12].copy_from_slice(&7u32.to_le_bytes());
                     b
                 },
-                "format version 7; this build reads version 2",
+                "format version 7; this build reads version 3",
             ),
         ];
         for (bytes, want) in cases {
@@ -402,6 +427,32 @@ mod tests {
         fs::write(&p, to_bytes("other-kind", &thing()).unwrap()).unwrap();
         let e = err(&p);
         assert!(e.contains("`other-kind`") && e.contains("`thing`"), "{e}");
+    }
+
+    /// `load_since` reads the versions from `oldest` on, and `load` only this build's.
+    #[test]
+    fn load_since_reads_older_versions_of_an_unchanged_kind() {
+        let d = dir("since");
+        let p = d.join("thing.ckpt");
+        let with_version = |v: u32| {
+            let mut b = thing().to_bytes().unwrap();
+            b[8..12].copy_from_slice(&v.to_le_bytes());
+            fs::write(&p, &b).unwrap();
+        };
+        with_version(FORMAT_VERSION - 1);
+        let back: Thing = load_since(&p, Thing::KIND, FORMAT_VERSION - 1).unwrap();
+        assert_eq!((back.raw, back.n), (thing().raw, thing().n));
+        let e = format!("{:#}", load::<Thing>(&p, Thing::KIND).unwrap_err());
+        assert!(
+            e.contains("this build reads version 3 of a `thing` file"),
+            "{e}"
+        );
+        with_version(FORMAT_VERSION - 2);
+        let e = format!(
+            "{:#}",
+            load_since::<Thing>(&p, Thing::KIND, FORMAT_VERSION - 1).unwrap_err()
+        );
+        assert!(e.contains("reads versions 2-3"), "{e}");
     }
 
     /// Serialises half-way, then fails.

@@ -60,6 +60,14 @@ pub struct TrainConfig {
     pub intrinsic_centering: u64,
     /// Checkpoint every K finished episodes (and at the end).
     pub checkpoint_every: usize,
+    /// Greedy evaluation every K finished episodes (0 = none). Not in the paper: the actor's
+    /// mean action Ac(φ), without the exploration noise and without learning, for
+    /// `eval_episodes` episodes of a fixed set (the same for every run and every evaluation),
+    /// one row in `DIR/eval.csv`. Training returns carry N(0, σ²) noise (§V: σ = 0.35), which
+    /// hides much of what the actor has learned (docs/RESULTS.md).
+    pub eval_every: usize,
+    /// Episodes per greedy evaluation.
+    pub eval_episodes: usize,
     /// Worker threads for physics and CPU rendering (0 = all cores).
     pub threads: usize,
     pub cacla: CaclaConfig,
@@ -85,6 +93,8 @@ impl Default for TrainConfig {
             intrinsic_weight: 1.0,
             intrinsic_centering: 0,
             checkpoint_every: 100,
+            eval_every: 100,
+            eval_episodes: 50,
             threads: 0,
             cacla: CaclaConfig::default(),
             per: PerConfig::default(),
@@ -133,6 +143,10 @@ impl TrainConfig {
         ensure!(
             self.checkpoint_every >= 1,
             "`checkpoint_every` must be >= 1"
+        );
+        ensure!(
+            self.eval_every == 0 || self.eval_episodes >= 1,
+            "`eval_episodes` must be at least 1 when `eval_every` is not 0"
         );
         let c = &self.cacla;
         ensure!(

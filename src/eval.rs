@@ -102,6 +102,21 @@ pub fn run_episodes(
     seed: u64,
     threads: usize,
 ) -> anyhow::Result<Vec<EpisodeRecord>> {
+    run_episodes_with(scene, episodes, envs, seed, threads, |env, out| {
+        policy.act(env, out)
+    })
+}
+
+/// [`run_episodes`] with the actions of every environment chosen by `act` (e.g. the mean
+/// action of a learner in training: `train`'s greedy evaluation).
+pub fn run_episodes_with(
+    scene: &SceneSpec,
+    episodes: usize,
+    envs: usize,
+    seed: u64,
+    threads: usize,
+    mut act: impl FnMut(&VecEnv, &mut Vec<[f32; 2]>) -> anyhow::Result<()>,
+) -> anyhow::Result<Vec<EpisodeRecord>> {
     let envs = envs.clamp(1, episodes.max(1));
     let mut env = VecEnv::new(scene, envs, seed, threads)?;
     let quota: Vec<usize> = (0..envs)
@@ -110,7 +125,7 @@ pub fn run_episodes(
     let mut per_env: Vec<Vec<EpisodeRecord>> = vec![Vec::new(); envs];
     let (mut actions, mut outs) = (Vec::new(), Vec::new());
     while per_env.iter().zip(&quota).any(|(r, &q)| r.len() < q) {
-        policy.act(&env, &mut actions)?;
+        act(&env, &mut actions)?;
         env.step(&actions, &mut outs);
         for (i, o) in outs.iter().enumerate() {
             if o.done && per_env[i].len() < quota[i] {

@@ -15,8 +15,13 @@
 //!
 //! The actor is a plain closure over a batch of latents returning the actor's outputs (the means
 //! of π): this module knows nothing of burn. The local models may be swapped for a GPU twin
-//! through [`Imagination::rollouts_with`]. Imagined transitions are never terminal: the paper's
-//! M_n and R_n predict no termination.
+//! through [`Imagination::rollouts_with`].
+//!
+//! Two rules keep imagined transitions in the form of real ones (neither is in the paper; both
+//! are `WorldModelConfig` fields): φ̂ is clamped to φ's range (≥ 0, a ReLU output), and a
+//! transition whose |r̂| reaches `imagined_terminal_reward` (a predicted grasp or topple) is
+//! terminal and ends its rollout. With the threshold 0 no imagined transition is terminal, as
+//! the paper's M_n and R_n predict no termination.
 
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -68,6 +73,8 @@ pub struct ImaginedTransition {
     pub depth: u32,
     /// n: the node whose model imagined it.
     pub node: NodeId,
+    /// 1 if |r̂_i| reached `imagined_terminal_reward` (the rollout ends with it), else 0.
+    pub terminal: u32,
 }
 
 /// Rollout settings and one RNG per environment.
@@ -79,6 +86,8 @@ pub struct Imagination {
     kind: ImaginationKind,
     d_max: usize,
     actor_sigma: f32,
+    clamp_latent: bool,
+    terminal_reward: f32,
     rngs: Vec<Pcg64>,
 }
 
@@ -96,6 +105,8 @@ impl Imagination {
             kind,
             d_max: cfg.d_max,
             actor_sigma: cfg.actor_sigma,
+            clamp_latent: cfg.clamp_imagined_latent,
+            terminal_reward: cfg.imagined_terminal_reward,
             rngs: (0..envs)
                 .map(|e| Pcg64::seed_from_u64(env_seed(seed ^ IMAGINATION_SEED_SALT, e as u64)))
                 .collect(),
@@ -170,22 +181,35 @@ impl Imagination {
             assert_eq!(outs.len(), queries.len(), "one output per query");
             let nexts: Vec<Latent> = outs
                 .iter()
-                .map(|o| o[..LATENT_DIM].try_into().expect("latent part"))
+                .map(|o| {
+                    let mut l: Latent = o[..LATENT_DIM].try_into().expect("latent part");
+                    if self.clamp_latent {
+                        // `x < 0` is false for NaN: a non-finite φ̂ stays so.
+                        l.iter_mut().filter(|x| **x < 0.0).for_each(|x| *x = 0.0);
+                    }
+                    l
+                })
                 .collect();
             let matched = wm.itm().nearest_batch(&nexts);
             let mut still = Vec::with_capacity(active.len());
             for (k, &e) in active.iter().enumerate() {
+                let reward = outs[k][LATENT_DIM];
+                let terminal = self.terminal_reward > 0.0 && reward.abs() >= self.terminal_reward;
                 out.push(ImaginedTransition {
                     phi: phi[e],
                     action: queries[k].action,
-                    reward: outs[k][LATENT_DIM],
+                    reward,
                     next_phi: nexts[k],
                     env: e as u32,
                     depth: level as u32,
                     node: node[e],
+                    terminal: terminal as u32,
                 });
                 depth[e] += 1;
                 phi[e] = nexts[k];
+                if terminal {
+                    continue;
+                }
                 // A non-finite prediction matches no node: the rollout ends there.
                 let Some((m, _)) = matched[k] else { continue };
                 node[e] = m;
@@ -246,6 +270,10 @@ mod tests {
         wm
     }
 
+    fn first_of(out: &[ImaginedTransition], e: u32) -> &ImaginedTransition {
+        out.iter().find(|t| t.env == e && t.depth == 0).unwrap()
+    }
+
     fn zero_actor(b: &[Latent]) -> Vec<Action> {
         vec![[0.0, 0.0]; b.len()]
     }
@@ -280,8 +308,65 @@ mod tests {
         // The transitions are the model's predictions.
         let t = &out[0];
         let o = wm.models().evaluate(&[Query::new(t.node, t.phi, t.action)])[0];
-        assert_eq!(&o[..LATENT_DIM], &t.next_phi);
+        let clamped: Vec<f32> = o[..LATENT_DIM].iter().map(|x| x.max(0.0)).collect();
+        assert_eq!(clamped, t.next_phi);
         assert_eq!(o[LATENT_DIM], t.reward);
+    }
+
+    /// φ̂ is clamped to φ's range (a NaN stays NaN and ends the rollout), and a predicted
+    /// terminal reward ends the rollout as a terminal transition; with both rules off the
+    /// prediction is stored as it is and the rollout runs to D_max.
+    #[test]
+    fn clamped_latents_and_predicted_terminals() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        let wm = trained(5, cfg.clone());
+        let starts = vec![(0, [0.2; LATENT_DIM]); 3];
+        // Every φ̂ has a negative first component; at the first level, environment 0's model
+        // predicts a grasp (r̂ = 9) and environment 1's a NaN.
+        let run = |cfg: &WorldModelConfig| {
+            let (mut out, mut level) = (Vec::new(), 0);
+            let d = Imagination::new(ImaginationKind::Static, cfg, 3, 1).rollouts_with(
+                &wm,
+                &starts,
+                zero_actor,
+                |q: &[Query], o: &mut Vec<[f32; OUT]>| {
+                    let mut row = [0.3f32; OUT];
+                    (row[0], row[LATENT_DIM]) = (-0.4, 0.0);
+                    o.clear();
+                    o.resize(q.len(), row);
+                    if level == 0 {
+                        o[0][LATENT_DIM] = 9.0;
+                        o[1][1] = f32::NAN;
+                    }
+                    level += 1;
+                },
+                &mut out,
+            );
+            (d, out)
+        };
+        let (d, out) = run(&cfg);
+        assert_eq!(d, vec![1, 1, 7], "a terminal, a NaN, a full rollout");
+        assert_eq!(
+            (first_of(&out, 0).terminal, first_of(&out, 0).reward),
+            (1, 9.0)
+        );
+        assert_eq!(first_of(&out, 0).next_phi[0], 0.0, "clamped");
+        let nan = first_of(&out, 1);
+        assert!(nan.next_phi[1].is_nan() && nan.terminal == 0);
+        assert!(out.iter().filter(|t| t.env == 2).all(|t| t.terminal == 0));
+        assert!(out.iter().all(|t| !(t.next_phi[0] < 0.0)));
+        let off = WorldModelConfig {
+            clamp_imagined_latent: false,
+            imagined_terminal_reward: 0.0,
+            ..cfg
+        };
+        let (d, out) = run(&off);
+        assert_eq!(d, vec![7, 1, 7]);
+        assert!(out.iter().all(|t| t.terminal == 0));
+        assert_eq!(first_of(&out, 0).next_phi[0], -0.4);
     }
 
     #[test]

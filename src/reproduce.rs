@@ -146,6 +146,8 @@ impl Preset {
             latent_updates_per_transition: 1.0,
             learning_starts: 32,
             checkpoint_every: 2,
+            eval_every: 2,
+            eval_episodes: 4,
             ..TrainConfig::default()
         };
         base.world_model.train_steps = 2;

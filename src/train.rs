@@ -39,6 +39,9 @@ use crate::world_model::{Action, Latent, StepInputs, WorldModel, LATENT_DIM as L
 
 /// Salt of the trainer's own RNG stream (exploration noise and replay sampling).
 const TRAINER_SEED_SALT: u64 = 0x7472_6169_6e65_7231;
+/// The seed of the greedy evaluation's environments, the same for every run (not the run's
+/// seed: the evaluation's episodes are a fixed test set).
+pub const EVAL_SEED: u64 = 0x6576_616c_7365_7431;
 
 /// One finished episode, as written to `metrics.csv`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -171,7 +174,12 @@ pub struct Trainer {
     imagination: Imagination,
     b_pixel: PixelReplay,
     b_latent: LatentReplay,
-    rng: Pcg64,
+    /// Draws the behaviour's actions (uniform during `random_steps`, then the Gaussian noise),
+    /// and nothing else: every variant of a seed acts on the same random numbers (common
+    /// random numbers), however differently its buffers fill.
+    action_rng: Pcg64,
+    /// Draws PER's minibatches.
+    replay_rng: Pcg64,
     /// s_t of every environment, `[N, 3, 32, 64]` u8.
     frames: Vec<u8>,
     running: Vec<Running>,
@@ -188,6 +196,10 @@ pub struct Trainer {
     /// Rows of `metrics.csv` and `losses.csv` written so far (a resume keeps this many).
     pub metrics_rows: u64,
     pub losses_rows: u64,
+    /// Greedy evaluations done so far: the rows of `eval.csv` (`eval_every`).
+    pub eval_rows: u64,
+    /// The multiple of `eval_every` at which the latest greedy evaluation ran (0: none yet).
+    pub eval_mark: u64,
 }
 
 /// The checkpoint file of a run directory.
@@ -201,6 +213,10 @@ const CHECKPOINT_KIND: &str = "trainer";
 /// The policy file of a run directory: the networks alone, small, for `eval` and `render`.
 pub const POLICY_FILE: &str = "policy.bin";
 
+/// The oldest checkpoint format version whose `policy.bin` layout is [`PolicyFile`]'s (version
+/// 3 changed only the trainer's state), so `eval` reads the policies of older runs.
+const POLICY_SINCE_VERSION: u32 = 2;
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct PolicyFile {
     cacla: crate::agent::cacla::CaclaConfig,
@@ -211,7 +227,7 @@ struct PolicyFile {
 /// The trained networks of the run in `dir` (its `policy.bin`), on `device`.
 pub fn load_policy(dir: &Path, device: &ComputeDevice) -> Result<Learner> {
     let p = dir.join(POLICY_FILE);
-    let f: PolicyFile = crate::checkpoint::load(&p, "policy")?;
+    let f: PolicyFile = crate::checkpoint::load_since(&p, "policy", POLICY_SINCE_VERSION)?;
     let backend = LearnerBackend::for_device(device)?;
     Learner::with_networks(f.cacla, &backend, &f.networks)
         .with_context(|| format!("cannot restore the networks from {}", p.display()))
@@ -229,7 +245,8 @@ struct TrainerStateRef<'a> {
     imagination: &'a Imagination,
     b_pixel: &'a PixelReplay,
     b_latent: &'a LatentReplay,
-    rng: &'a Pcg64,
+    action_rng: &'a Pcg64,
+    replay_rng: &'a Pcg64,
     running: &'a [Running],
     r_int_baseline: &'a IntrinsicBaseline,
     ae_budget: f64,
@@ -240,6 +257,8 @@ struct TrainerStateRef<'a> {
     wall_s: f64,
     metrics_rows: u64,
     losses_rows: u64,
+    eval_rows: u64,
+    eval_mark: u64,
 }
 
 #[derive(serde::Deserialize)]
@@ -252,7 +271,8 @@ struct TrainerState {
     imagination: Imagination,
     b_pixel: PixelReplay,
     b_latent: LatentReplay,
-    rng: Pcg64,
+    action_rng: Pcg64,
+    replay_rng: Pcg64,
     running: Vec<Running>,
     r_int_baseline: IntrinsicBaseline,
     ae_budget: f64,
@@ -263,6 +283,8 @@ struct TrainerState {
     wall_s: f64,
     metrics_rows: u64,
     losses_rows: u64,
+    eval_rows: u64,
+    eval_mark: u64,
 }
 
 impl Trainer {
@@ -285,7 +307,8 @@ impl Trainer {
         Ok(Self {
             b_pixel: PixelReplay::new(cfg.pixel_buffer, cfg.per.clone()),
             b_latent: LatentReplay::new(cfg.latent_buffer, cfg.per.clone()),
-            rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 0)),
+            action_rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 0)),
+            replay_rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 1)),
             running: vec![Running::default(); n],
             r_int_baseline: IntrinsicBaseline::default(),
             env,
@@ -303,6 +326,8 @@ impl Trainer {
             wall_before: 0.0,
             metrics_rows: 0,
             losses_rows: 0,
+            eval_rows: 0,
+            eval_mark: 0,
             cfg,
         })
     }
@@ -330,7 +355,8 @@ impl Trainer {
             imagination: &self.imagination,
             b_pixel: &self.b_pixel,
             b_latent: &self.b_latent,
-            rng: &self.rng,
+            action_rng: &self.action_rng,
+            replay_rng: &self.replay_rng,
             running: &self.running,
             r_int_baseline: &self.r_int_baseline,
             ae_budget: self.ae_budget,
@@ -341,6 +367,8 @@ impl Trainer {
             wall_s: self.wall_s(),
             metrics_rows: self.metrics_rows,
             losses_rows: self.losses_rows,
+            eval_rows: self.eval_rows,
+            eval_mark: self.eval_mark,
         };
         crate::checkpoint::save(path, CHECKPOINT_KIND, &state)
     }
@@ -381,7 +409,8 @@ impl Trainer {
             imagination: st.imagination,
             b_pixel: st.b_pixel,
             b_latent: st.b_latent,
-            rng: st.rng,
+            action_rng: st.action_rng,
+            replay_rng: st.replay_rng,
             frames: st.frames,
             running: st.running,
             r_int_baseline: st.r_int_baseline,
@@ -394,8 +423,32 @@ impl Trainer {
             wall_before: st.wall_s,
             metrics_rows: st.metrics_rows,
             losses_rows: st.losses_rows,
+            eval_rows: st.eval_rows,
+            eval_mark: st.eval_mark,
             cfg,
         })
+    }
+
+    /// The greedy evaluation of the current actor (`eval_every`): `eval_episodes` episodes of
+    /// the mean action Ac(f(s)) on `scene`, in environments seeded with [`EVAL_SEED`], so every
+    /// evaluation of every run plays the same episodes. Nothing learns and no RNG of the run is
+    /// drawn, so the training that follows is the same with or without it.
+    pub fn greedy_eval(&mut self, scene: &SceneSpec) -> Result<crate::eval::EvalSummary> {
+        let (learner, renderer) = (&self.learner, &mut self.renderer);
+        let mut frames = Vec::new();
+        let records = crate::eval::run_episodes_with(
+            scene,
+            self.cfg.eval_episodes,
+            self.cfg.envs,
+            EVAL_SEED,
+            crate::sim::threads_or_all(self.cfg.threads),
+            |env, out| {
+                env.render(renderer, &mut frames)?;
+                *out = learner.act_mean(&learner.encode(&frames)?)?;
+                Ok(())
+            },
+        )?;
+        Ok(crate::eval::EvalSummary::from_records(&records))
     }
 
     /// β of PER, annealed over the run's episodes.
@@ -420,7 +473,7 @@ impl Trainer {
         // 2. a_t = clip(Ac(φ_t) + N(0, σ²)), or uniform during the first `random_steps`.
         let actions: Vec<Action> = if self.env_steps < self.cfg.random_steps {
             (0..n)
-                .map(|_| std::array::from_fn(|_| self.rng.random_range(-1.0..1.0)))
+                .map(|_| std::array::from_fn(|_| self.action_rng.random_range(-1.0..1.0)))
                 .collect()
         } else {
             let mean = self.learner.act_mean(&phi)?;
@@ -428,7 +481,7 @@ impl Trainer {
             mean.iter()
                 .map(|m| {
                     std::array::from_fn(|k| {
-                        let z: f32 = self.rng.sample(StandardNormal);
+                        let z: f32 = self.action_rng.sample(StandardNormal);
                         (m[k] + sigma * z).clamp(-1.0, 1.0)
                     })
                 })
@@ -518,7 +571,7 @@ impl Trainer {
                 a: t.action,
                 r: t.reward,
                 phi_next: t.next_phi,
-                terminal: false,
+                terminal: t.terminal != 0,
                 imagined: true,
             });
         }
@@ -566,7 +619,7 @@ impl Trainer {
         let beta = self.beta();
         self.b_pixel
             .per
-            .sample(self.cfg.batch, beta, &mut self.rng, &mut s);
+            .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
         let b = &self.b_pixel;
         let mut fs = Vec::with_capacity(s.index.len() * FRAME_LEN);
         let mut fn_ = Vec::with_capacity(s.index.len() * FRAME_LEN);
@@ -605,7 +658,7 @@ impl Trainer {
         let beta = self.beta();
         self.b_latent
             .per
-            .sample(self.cfg.batch, beta, &mut self.rng, &mut s);
+            .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
         let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| self.b_latent.get(i)).collect();
         let phi: Vec<Latent> = ts.iter().map(|t| t.phi).collect();
         let phi_next: Vec<Latent> = ts.iter().map(|t| t.phi_next).collect();
@@ -689,10 +742,16 @@ pub struct RunFiles {
     pub dir: PathBuf,
     metrics: BufWriter<File>,
     losses: BufWriter<File>,
+    eval: BufWriter<File>,
 }
 
+/// The header of `eval.csv`: one row per greedy evaluation (`eval_every`), after `episodes`
+/// training episodes and `env_steps` environment steps.
+pub const EVAL_HEADER: &str = "episodes,env_steps,success_rate,topple_rate,mean_return,mean_steps";
+
 impl RunFiles {
-    /// Creates `dir` and writes `config.toml`, and the headers of `metrics.csv` and `losses.csv`.
+    /// Creates `dir` and writes `config.toml`, and the headers of `metrics.csv`, `losses.csv`
+    /// and `eval.csv`.
     pub fn create(dir: &Path, cfg: &TrainConfig) -> Result<Self> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
@@ -714,13 +773,15 @@ impl RunFiles {
                 "losses.csv",
                 "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv",
             )?,
+            eval: open("eval.csv", EVAL_HEADER)?,
             dir: dir.to_path_buf(),
         })
     }
 
     /// Reopens the files of a run being resumed, keeping the header and the first
-    /// `metrics_rows` / `losses_rows` rows (rows written after the checkpoint are redone).
-    pub fn reopen(dir: &Path, metrics_rows: u64, losses_rows: u64) -> Result<Self> {
+    /// `metrics_rows` / `losses_rows` / `eval_rows` rows (rows written after the checkpoint are
+    /// redone).
+    pub fn reopen(dir: &Path, metrics_rows: u64, losses_rows: u64, eval_rows: u64) -> Result<Self> {
         let keep = |name: &str, rows: u64| -> Result<BufWriter<File>> {
             let p = dir.join(name);
             let text = std::fs::read_to_string(&p)
@@ -744,6 +805,7 @@ impl RunFiles {
         Ok(Self {
             metrics: keep("metrics.csv", metrics_rows)?,
             losses: keep("losses.csv", losses_rows)?,
+            eval: keep("eval.csv", eval_rows)?,
             dir: dir.to_path_buf(),
         })
     }
@@ -771,9 +833,25 @@ impl RunFiles {
         Ok(())
     }
 
+    /// One `eval.csv` row.
+    pub fn eval(
+        &mut self,
+        episodes: usize,
+        env_steps: u64,
+        e: &crate::eval::EvalSummary,
+    ) -> Result<()> {
+        writeln!(
+            self.eval,
+            "{episodes},{env_steps},{},{},{},{}",
+            e.success_rate, e.topple_rate, e.mean_return, e.mean_steps
+        )?;
+        Ok(())
+    }
+
     pub fn flush(&mut self) -> Result<()> {
         self.metrics.flush()?;
         self.losses.flush()?;
+        self.eval.flush()?;
         Ok(())
     }
 }
@@ -823,7 +901,7 @@ pub fn run(
     }
     let (mut t, mut files) = if opts.resume {
         let t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
-        let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows)?;
+        let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows, t.eval_rows)?;
         (t, files)
     } else {
         let files = RunFiles::create(out, &cfg)?;
@@ -873,6 +951,7 @@ pub fn run(
     let every = t.cfg.checkpoint_every;
     let mut next_ckpt = (t.episodes / every + 1) * every;
     let mut recent: Vec<bool> = Vec::new();
+    let mut greedy: Option<f64> = None;
     while t.episodes < t.cfg.episodes {
         let rows = t.step()?;
         for r in &rows {
@@ -889,12 +968,23 @@ pub fn run(
         }
         files.losses(&mut t)?;
         t.losses_rows += 1;
+        let every_eval = t.cfg.eval_every as u64;
+        if every_eval > 0 && t.episodes as u64 / every_eval > t.eval_mark / every_eval {
+            // Once per multiple of `eval_every` passed (several may pass in one lockstep: one
+            // evaluation, at the last of them).
+            t.eval_mark = t.episodes as u64 / every_eval * every_eval;
+            let e = t.greedy_eval(scene)?;
+            files.eval(t.eval_mark as usize, t.env_steps, &e)?;
+            t.eval_rows += 1;
+            greedy = Some(e.success_rate);
+        }
         files.flush()?;
         let last: Vec<&bool> = recent.iter().rev().take(100).collect();
         let rate = last.iter().filter(|&&&s| s).count() as f64 / last.len().max(1) as f64;
         bar.set_position(t.episodes.min(t.cfg.episodes) as u64);
+        let greedy_msg = greedy.map_or(String::new(), |g| format!("  greedy {:.0}%", 100.0 * g));
         bar.set_message(format!(
-            "success(100) {:.0}%  {:.1} steps/s  nodes {}",
+            "success(100) {:.0}%{greedy_msg}  {:.1} steps/s  nodes {}",
             100.0 * rate,
             t.env_steps as f64 / t.wall_s(),
             t.world_model.nodes()

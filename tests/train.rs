@@ -2,6 +2,7 @@
 
 use lagrasp::config::TrainConfig;
 use lagrasp::gpu::ComputeDevice;
+use lagrasp::imagination::ImaginationKind;
 use lagrasp::scene::SceneSpec;
 use lagrasp::train::{RunOptions, CHECKPOINT_FILE};
 
@@ -18,6 +19,8 @@ pub fn small_config(seed: u64) -> TrainConfig {
         latent_updates_per_transition: 1.0,
         learning_starts: 16,
         checkpoint_every: 4,
+        eval_every: 4,
+        eval_episodes: 4,
         threads: 2,
         ..Default::default()
     }
@@ -151,6 +154,52 @@ fn resume_continues_exactly_where_the_run_stopped() {
         // Every column but the wall time.
         assert_eq!(x[..9], y[..9], "episode rows differ");
     }
+    // The greedy evaluations (after 4, 8 and 12 episodes) too, the one before the kill kept
+    // and those after it made once.
+    let (ea, eb) = (read_csv(&a.join("eval.csv")), read_csv(&b.join("eval.csv")));
+    assert_eq!(ea.len(), 3, "{ea:?}");
+    assert_eq!(ea, eb);
+}
+
+/// The greedy evaluation draws on no RNG of the run and trains nothing: a run with it has the
+/// same episodes as one without it. Its rows are at the multiples of `eval_every`.
+#[test]
+fn greedy_evaluation_changes_no_training_episode() {
+    let base = std::env::temp_dir().join(format!("lagrasp-greedy-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let sc = SceneSpec::default_scene();
+    let dev = ComputeDevice::Cpu;
+    let run = |eval_every: usize, name: &str| {
+        let cfg = TrainConfig {
+            eval_every,
+            ..small_config(6)
+        };
+        let dir = base.join(name);
+        lagrasp::train::run(cfg, &sc, &dev, &dir, &RunOptions::default()).unwrap();
+        let eps: Vec<Vec<String>> = read_csv(&dir.join("metrics.csv"))
+            .into_iter()
+            .map(|r| r[..9].to_vec())
+            .collect();
+        (eps, read_csv(&dir.join("eval.csv")))
+    };
+    let (with, evals) = run(3, "with");
+    let (without, none) = run(0, "without");
+    assert_eq!(with, without);
+    assert!(none.is_empty());
+    // Multiples of 3, increasing, the last at 6 (two may pass in one lockstep: one row).
+    let marks: Vec<u64> = evals.iter().map(|r| r[0].parse().unwrap()).collect();
+    assert!(marks.windows(2).all(|w| w[0] < w[1]), "{marks:?}");
+    assert!(marks.iter().all(|m| m % 3 == 0), "{marks:?}");
+    assert_eq!(marks.last(), Some(&6), "{marks:?}");
+    for r in &evals {
+        let success: f64 = r[2].parse().unwrap();
+        let steps: f64 = r[5].parse().unwrap();
+        assert!(
+            (0.0..=1.0).contains(&success) && (1.0..=50.0).contains(&steps),
+            "{r:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&base);
 }
 
 /// `random_steps`: while it lasts the behaviour does not depend on the actor (two different
@@ -184,6 +233,41 @@ fn random_steps_act_without_the_actor() {
     let _ = std::fs::remove_dir_all(&base);
 }
 
+/// Common random numbers: the behaviour's actions have a random stream of their own, so the
+/// variants of one seed act alike while the actions are random (`random_steps`), although
+/// `static` fills B_latent faster and so starts drawing PER minibatches earlier.
+#[test]
+fn every_variant_of_a_seed_sees_the_same_random_warm_up() {
+    let base = std::env::temp_dir().join(format!("lagrasp-crn-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let sc = SceneSpec::embedded("nico_grasp_author").unwrap();
+    let dev = ComputeDevice::Cpu;
+    let outcomes = |variant: ImaginationKind| {
+        let cfg = TrainConfig {
+            episodes: 8,
+            random_steps: 1_000_000,
+            variant,
+            ..small_config(4)
+        };
+        let dir = base.join(variant.name());
+        lagrasp::train::run(cfg, &sc, &dev, &dir, &RunOptions::default()).unwrap();
+        let rows = read_csv(&dir.join("metrics.csv"));
+        let imagined: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
+        // (env, ext_return, steps) of each episode.
+        let eps: Vec<_> = rows
+            .into_iter()
+            .map(|r| (r[1].clone(), r[2].clone(), r[6].clone()))
+            .collect();
+        (eps, imagined)
+    };
+    let (none, none_imagined) = outcomes(ImaginationKind::None);
+    let (stat, stat_imagined) = outcomes(ImaginationKind::Static);
+    assert_eq!(none_imagined, 0);
+    assert!(stat_imagined > 0, "static imagined nothing");
+    assert_eq!(none, stat);
+    let _ = std::fs::remove_dir_all(&base);
+}
+
 /// Raising the target of a finished run (`--resume DIR --episodes N`) logs the episodes that
 /// ended past the first target, in its last lockstep, from `beyond.csv`: every episode index
 /// appears once, and those rows are the ones the first call ended.
@@ -192,20 +276,26 @@ fn raising_a_finished_runs_target_loses_no_episode() {
     let dir = std::env::temp_dir().join(format!("lagrasp-raise-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let (sc, dev) = (SceneSpec::default_scene(), ComputeDevice::Cpu);
-    let cfg = TrainConfig {
-        episodes: 7,
-        envs: 8,
-        ..small_config(3)
-    };
-    lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &RunOptions::default()).unwrap();
-    let first = read_csv(&dir.join("metrics.csv"));
-    assert_eq!(first.len(), 7);
-    // This seed's last lockstep ends more episodes than the target needs: the path under test.
-    let beyond: Vec<Vec<String>> = std::fs::read_to_string(dir.join(lagrasp::train::BEYOND_FILE))
-        .unwrap()
-        .lines()
-        .map(|l| l.split(',').map(str::to_string).collect())
-        .collect();
+    // The path under test needs a run whose last lockstep ends more episodes than its target
+    // needs: the first seed that does.
+    let (cfg, first, beyond) = (1..=20)
+        .find_map(|seed| {
+            let cfg = TrainConfig {
+                episodes: 7,
+                envs: 8,
+                ..small_config(seed)
+            };
+            lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &RunOptions::default()).unwrap();
+            let first = read_csv(&dir.join("metrics.csv"));
+            assert_eq!(first.len(), 7);
+            let text = std::fs::read_to_string(dir.join(lagrasp::train::BEYOND_FILE)).ok()?;
+            let beyond: Vec<Vec<String>> = text
+                .lines()
+                .map(|l| l.split(',').map(str::to_string).collect())
+                .collect();
+            Some((cfg, first, beyond))
+        })
+        .expect("no seed in 1..=20 ends more than 7 episodes in its last lockstep");
     assert!(!beyond.is_empty());
     assert_eq!(beyond[0][0], "7");
     let resumed = RunOptions {

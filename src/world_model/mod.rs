@@ -159,6 +159,17 @@ pub struct WorldModelConfig {
     pub new_node_reliable: bool,
     /// How a new node's local model starts (open point).
     pub new_model_init: ModelInit,
+    /// Whether an imagined φ̂ is clamped to φ's range, φ̂ ≥ 0 (φ is a ReLU output, §V
+    /// "Parameters"; M_n's output is linear and may leave it). Not in the paper. A non-finite
+    /// component stays non-finite, so the rollout still ends there.
+    pub clamp_imagined_latent: bool,
+    /// An imagined transition whose |r̂| is at least this ends its rollout and is stored as
+    /// terminal; 0: never (the paper's M_n and R_n predict no termination). Not in the paper.
+    /// Here every non-zero r_ext ends the episode (§V: +10 grasped, −10 toppled, 0 otherwise)
+    /// and the real latent transitions carry their terminal flag (PAPER-NOTES), so without it
+    /// an imagined grasp bootstraps from γ·V(φ̂') where a real one stops, and the rollout goes
+    /// on from a final frame that real transitions never continue from.
+    pub imagined_terminal_reward: f32,
 }
 
 impl Default for WorldModelConfig {
@@ -184,6 +195,10 @@ impl Default for WorldModelConfig {
             imagination_scale: ImaginationScale::LifeMax,
             new_node_reliable: false,
             new_model_init: ModelInit::Fresh,
+            clamp_imagined_latent: true,
+            // Half the terminal rewards' magnitude (§V: ±10): R_n's prediction is nearer a
+            // grasp's or a topple's reward than the 0 of every other step.
+            imagined_terminal_reward: 5.0,
         }
     }
 }
@@ -210,6 +225,12 @@ impl WorldModelConfig {
         range("buffer_size", self.buffer_size as f64, 1.0, 1_000_000.0)?;
         range("d_max", self.d_max as f64, 0.0, 1000.0)?;
         range("actor_sigma", self.actor_sigma as f64, 0.0, 10.0)?;
+        range(
+            "imagined_terminal_reward",
+            self.imagined_terminal_reward as f64,
+            0.0,
+            1e6,
+        )?;
         Ok(())
     }
 
