@@ -10,6 +10,9 @@
 //! - `fig5.png`: the same for LA-imagination at each D_max, with Deep ICAC for reference;
 //! - `runs.md`: one row per run (its seed's figures, and how its last episodes ended).
 //!
+//! Runs that logged greedy evaluations (`eval.csv`, `TrainConfig::eval_every`) also get the
+//! mean action's success and return at the end (their last evaluation), in both tables.
+//!
 //! Runs made on other machines merge: pass all their folders.
 
 use std::collections::BTreeMap;
@@ -39,6 +42,16 @@ pub struct Run {
     pub episodes: Vec<Episode>,
     /// The learner at the end (the last row of `losses.csv`), when the run logged it.
     pub end: Option<LearnerEnd>,
+    /// Its greedy evaluations in order (`eval.csv`; empty when it logged none).
+    pub greedy: Vec<Greedy>,
+}
+
+/// One `eval.csv` row: the mean action's episodes after `episodes` training episodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Greedy {
+    pub episodes: f64,
+    pub success_rate: f64,
+    pub mean_return: f64,
 }
 
 /// The last `losses.csv` row's signs of a learner that went blind or diverged.
@@ -98,12 +111,14 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
             cfg.episodes
         );
         let end = read_learner_end(&dir.join("losses.csv"));
+        let greedy = read_greedy(&dir.join("eval.csv"))?;
         runs.push(Run {
             dir,
             cfg,
             returns,
             episodes,
             end,
+            greedy,
         });
     }
     // One run per (variant, D_max, seed), and one episode count per (variant, D_max): folders
@@ -197,6 +212,41 @@ fn read_learner_end(path: &Path) -> Option<LearnerEnd> {
     })
 }
 
+/// The rows of an `eval.csv` (none when the file is absent: runs of older versions).
+fn read_greedy(path: &Path) -> Result<Vec<Greedy>> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(Vec::new());
+    };
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let c = ["episodes", "success_rate", "mean_return"]
+        .map(|name| {
+            header
+                .iter()
+                .position(|h| *h == name)
+                .with_context(|| format!("{} has no `{name}` column", path.display()))
+        })
+        .into_iter()
+        .collect::<Result<Vec<usize>>>()?;
+    lines
+        .enumerate()
+        .filter(|(_, l)| !l.is_empty())
+        .map(|(i, line)| {
+            let f: Vec<&str> = line.split(',').collect();
+            let parse = |k: usize| -> Result<f64> {
+                f.get(c[k]).and_then(|v| v.parse().ok()).with_context(|| {
+                    format!("{} line {}: bad field {}", path.display(), i + 2, c[k] + 1)
+                })
+            };
+            Ok(Greedy {
+                episodes: parse(0)?,
+                success_rate: parse(1)?,
+                mean_return: parse(2)?,
+            })
+        })
+        .collect()
+}
+
 /// Mean and sample standard deviation (0 for one value).
 pub fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
@@ -246,6 +296,9 @@ pub struct Scores {
     pub episodes: usize,
     pub speed: (f64, f64),
     pub convergence: (f64, f64),
+    /// The mean action's success rate and return at the end (each seed's last greedy
+    /// evaluation), mean ± std over seeds; `None` unless every seed logged one.
+    pub greedy: Option<((f64, f64), (f64, f64))>,
 }
 
 /// Learning speed and convergence of a group, mean ± std over its seeds. The runs are cut to
@@ -261,11 +314,18 @@ pub fn scores(runs: &[&Run], window: usize) -> Scores {
         .iter()
         .map(|r| mean_std(&r.returns[episodes.saturating_sub(w)..episodes]).0)
         .collect();
+    let last: Option<Vec<Greedy>> = runs.iter().map(|r| r.greedy.last().copied()).collect();
+    let greedy = last.filter(|l| !l.is_empty()).map(|l| {
+        let success: Vec<f64> = l.iter().map(|g| 100.0 * g.success_rate).collect();
+        let ret: Vec<f64> = l.iter().map(|g| g.mean_return).collect();
+        (mean_std(&success), mean_std(&ret))
+    });
     Scores {
         seeds: runs.len(),
         episodes,
         speed: mean_std(&speed),
         convergence: mean_std(&conv),
+        greedy,
     }
 }
 
@@ -325,6 +385,23 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
         "convergence, paper (last 100 of 10K)",
         cols.iter().map(|c| format!("{:.1}", c.3)).collect(),
     );
+    if cols
+        .iter()
+        .any(|c| c.1.as_ref().is_some_and(|s| s.greedy.is_some()))
+    {
+        row(
+            &mut t,
+            "mean action at the end, ours: success, return (each seed's last greedy evaluation)",
+            cols.iter()
+                .map(|c| match c.1.as_ref().and_then(|s| s.greedy) {
+                    Some(((sm, ss), (rm, rs))) => {
+                        format!("{sm:.1} ± {ss:.1}%, {rm:.2} ± {rs:.2}")
+                    }
+                    None => "—".into(),
+                })
+                .collect(),
+        );
+    }
     row(
         &mut t,
         "seeds × episodes, ours",
@@ -345,13 +422,15 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
 /// One row per run, sorted by (variant, D_max, seed): its learning speed and convergence (the
 /// figures Table I averages), and over the last `window` episodes the success and topple rates,
 /// the mean episode length, r_int per real step, imagined transitions per real step, the ITM's
-/// nodes at the end, and the learner's [`LearnerEnd`] (— when not logged).
+/// nodes at the end, the learner's [`LearnerEnd`], and the mean action's success and return in
+/// its last greedy evaluation (— when not logged).
 pub fn runs_table(runs: &[Run], window: usize) -> String {
     let mut t = format!(
         "| run | learning speed | convergence | last {window}: success | topple | steps per \
          episode | r_int per step | imagined per step | ITM nodes at the end | φ spread \
-         (latent_cv) at the end | latent critic loss at the end |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|\n"
+         (latent_cv) at the end | latent critic loss at the end | mean action at the end: \
+         success (return) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
         for r in group {
@@ -370,8 +449,11 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                     format!("{:.3}", e.latent_critic_loss),
                 )
             });
+            let greedy = r.greedy.last().map_or("—".into(), |g| {
+                format!("{:.0}% ({:+.2})", 100.0 * g.success_rate, g.mean_return)
+            });
             t.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} | {cv} | {lc} |\n",
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} | {cv} | {lc} | {greedy} |\n",
                 r.dir.file_name().map_or_else(
                     || r.dir.display().to_string(),
                     |f| f.to_string_lossy().into_owned()
@@ -551,10 +633,23 @@ mod tests {
                 latent_cv: 0.0123,
                 latent_critic_loss: 697.25,
             }),
+            greedy: vec![
+                Greedy {
+                    episodes: 2.0,
+                    success_rate: 0.0,
+                    mean_return: 0.0,
+                },
+                Greedy {
+                    episodes: 4.0,
+                    success_rate: 0.625,
+                    mean_return: 3.5,
+                },
+            ],
         };
         let unlogged = Run {
             dir: PathBuf::from("runs/la-d7-s2"),
             end: None,
+            greedy: Vec::new(),
             ..run.clone()
         };
         let t = runs_table(&[run, unlogged], 2);
@@ -562,10 +657,60 @@ mod tests {
         assert_eq!(
             rows,
             [
-                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | 1.23e-2 | 697.250 |",
-                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | — | — |",
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | 1.23e-2 | 697.250 | 62% (+3.50) |",
+                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | — | — | — |",
             ]
         );
+    }
+
+    /// `eval.csv` rows by column name (an absent file: none; a bad field: an error naming the
+    /// file and line), and Table I's greedy figures: each seed's last evaluation, averaged.
+    #[test]
+    fn greedy_evaluations_are_read_and_averaged_over_seeds() {
+        let dir = std::env::temp_dir().join(format!("lagrasp-report-eval-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("eval.csv");
+        std::fs::write(
+            &path,
+            "episodes,env_steps,success_rate,topple_rate,mean_return,mean_steps\n\
+             100,900,0.2,0.5,-3,4.5\n200,1800,0.6,0.4,2,3.1\n",
+        )
+        .unwrap();
+        let g = read_greedy(&path).unwrap();
+        assert_eq!(g.len(), 2);
+        assert_eq!(
+            g[1],
+            Greedy {
+                episodes: 200.0,
+                success_rate: 0.6,
+                mean_return: 2.0
+            }
+        );
+        assert!(read_greedy(&dir.join("absent.csv")).unwrap().is_empty());
+        std::fs::write(&path, "episodes,success_rate,mean_return\n100,x,1\n").unwrap();
+        let e = format!("{:#}", read_greedy(&path).unwrap_err());
+        assert!(e.contains("eval.csv line 2"), "{e}");
+
+        let run = |seed, greedy: Vec<Greedy>| Run {
+            dir: PathBuf::from(format!("runs/none-d7-s{seed}")),
+            cfg: TrainConfig::default(),
+            returns: vec![0.0; 4],
+            episodes: vec![Episode::default(); 4],
+            end: None,
+            greedy,
+        };
+        let (a, b) = (run(1, g.clone()), run(2, vec![g[0]]));
+        let s = scores(&[&a, &b], 2);
+        let ((sm, ss), (rm, _)) = s.greedy.unwrap();
+        // Last evaluations: 60% (+2) and 20% (−3).
+        assert!(
+            (sm - 40.0).abs() < 1e-9 && (ss - 800f64.sqrt()).abs() < 1e-9,
+            "{sm} {ss}"
+        );
+        assert!((rm + 0.5).abs() < 1e-12);
+        let unlogged = run(3, Vec::new());
+        assert!(scores(&[&a, &unlogged], 2).greedy.is_none());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// The learner's end comes from the last row of `losses.csv` (its first rows may have empty

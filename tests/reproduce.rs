@@ -59,7 +59,15 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     assert_eq!(first["runs"], 8);
     assert_eq!(first["started"], 8);
     let table = std::fs::read_to_string(dir.join("table1.md")).unwrap();
-    for want in ["Deep ICAC", "+ LA-imagination", "-2.039", "5.571", "2 × 4"] {
+    // The smoke preset evaluates the mean action every 2 episodes: Table I has its row.
+    for want in [
+        "Deep ICAC",
+        "+ LA-imagination",
+        "-2.039",
+        "5.571",
+        "2 × 4",
+        "mean action at the end",
+    ] {
         assert!(table.contains(want), "table1.md lacks {want}:\n{table}");
     }
     assert!(png_size(&dir.join("fig4.png")).0 > 100);
@@ -71,6 +79,8 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     for run in ["none-d7-s1", "la-d1-s2"] {
         let m = std::fs::read_to_string(dir.join("runs").join(run).join("metrics.csv")).unwrap();
         assert_eq!(m.lines().count(), 1 + 4, "{run}: 4 episodes");
+        let e = std::fs::read_to_string(dir.join("runs").join(run).join("eval.csv")).unwrap();
+        assert!(e.lines().count() >= 2, "{run}: no greedy evaluation\n{e}");
     }
 
     // Again: nothing is redone. With one run's done-marker gone it resumes that run only (from
