@@ -357,7 +357,7 @@ mod tests {
         let nan = first_of(&out, 1);
         assert!(nan.next_phi[1].is_nan() && nan.terminal == 0);
         assert!(out.iter().filter(|t| t.env == 2).all(|t| t.terminal == 0));
-        assert!(out.iter().all(|t| !(t.next_phi[0] < 0.0)));
+        assert!(out.iter().all(|t| t.next_phi[0] >= 0.0));
         let off = WorldModelConfig {
             clamp_imagined_latent: false,
             imagined_terminal_reward: 0.0,
