@@ -32,19 +32,21 @@ fn register_font() -> Result<()> {
     .map_err(|e| anyhow!(e))
 }
 
-/// Draws `curves` (x = episode) with their ±1 std bands into a PNG at `path`.
-pub fn curves(path: &Path, title: &str, curves: &[Curve]) -> Result<()> {
+/// Draws `curves` (x = episode) with their ±1 std bands into a PNG at `path`; `y_desc` names
+/// the y axis.
+pub fn curves(path: &Path, title: &str, y_desc: &str, curves: &[Curve]) -> Result<()> {
     register_font()?;
     let e = |err: String| anyhow!("cannot draw {}: {err}", path.display());
     let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
-        let n = curves
-            .iter()
-            .map(|c| c.mean.len())
-            .max()
-            .unwrap_or(0)
-            .max(2);
+        let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &x in curves.iter().flat_map(|c| &c.x) {
+            (x0, x1) = (x0.min(x), x1.max(x));
+        }
+        if !(x0.is_finite() && x1 > x0) {
+            (x0, x1) = (0.0, x0.max(0.0) + 1.0);
+        }
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for c in curves {
             for (m, s) in c.mean.iter().zip(&c.std) {
@@ -61,22 +63,26 @@ pub fn curves(path: &Path, title: &str, curves: &[Curve]) -> Result<()> {
             .margin(14)
             .x_label_area_size(44)
             .y_label_area_size(56)
-            .build_cartesian_2d(0f64..(n - 1) as f64, (lo - pad)..(hi + pad))
+            .build_cartesian_2d(x0..x1, (lo - pad)..(hi + pad))
             .map_err(|x| e(x.to_string()))?;
         chart
             .configure_mesh()
             .x_desc("episode")
             .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_desc("extrinsic return per episode")
+            .y_desc(y_desc)
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(|x| e(x.to_string()))?;
         for (i, c) in curves.iter().enumerate() {
             let color = COLORS[i % COLORS.len()].to_rgba();
-            let upper = c.mean.iter().zip(&c.std).map(|(m, s)| m + s);
-            let lower = c.mean.iter().zip(&c.std).map(|(m, s)| m - s);
-            let mut band: Vec<(f64, f64)> = upper.enumerate().map(|(x, y)| (x as f64, y)).collect();
-            let mut low: Vec<(f64, f64)> = lower.enumerate().map(|(x, y)| (x as f64, y)).collect();
+            let points = |f: fn(f64, f64) -> f64| -> Vec<(f64, f64)> {
+                c.x.iter()
+                    .zip(c.mean.iter().zip(&c.std))
+                    .map(|(&x, (&m, &s))| (x, f(m, s)))
+                    .collect()
+            };
+            let mut band = points(|m, s| m + s);
+            let mut low = points(|m, s| m - s);
             low.reverse();
             band.extend(low);
             chart
@@ -85,12 +91,7 @@ pub fn curves(path: &Path, title: &str, curves: &[Curve]) -> Result<()> {
                     color.mix(0.18).filled(),
                 )))
                 .map_err(|x| e(x.to_string()))?;
-            let line: Vec<(f64, f64)> = c
-                .mean
-                .iter()
-                .enumerate()
-                .map(|(x, &y)| (x as f64, y))
-                .collect();
+            let line = points(|m, _| m);
             chart
                 .draw_series(LineSeries::new(line, color.stroke_width(2)))
                 .map_err(|x| e(x.to_string()))?

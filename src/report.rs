@@ -8,7 +8,9 @@
 //!   paper's Table I;
 //! - `fig4.png`: the moving-average return of each Table I variant, mean over seeds ±1 std;
 //! - `fig5.png`: the same for LA-imagination at each D_max, with Deep ICAC for reference;
-//! - `runs.md`: one row per run (its seed's figures, and how its last episodes ended).
+//! - `runs.md`: one row per run (its seed's figures, and how its last episodes ended);
+//! - `fig4-greedy.png`: the mean action's success rate at each greedy evaluation of the Table I
+//!   variants, mean over seeds ±1 std (when the runs logged `eval.csv`).
 //!
 //! Runs that logged greedy evaluations (`eval.csv`, `TrainConfig::eval_every`) also get the
 //! mean action's success and return at the end (their last evaluation), in both tables.
@@ -472,11 +474,20 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
     t
 }
 
-/// One curve of a figure: mean and std over seeds of the smoothed returns.
+/// One curve of a figure: at each x (an episode), the mean and std over seeds.
 pub struct Curve {
     pub label: String,
+    pub x: Vec<f64>,
     pub mean: Vec<f64>,
     pub std: Vec<f64>,
+}
+
+/// The label of a curve of `seeds` runs.
+fn seeds_label(label: &str, seeds: usize) -> String {
+    match seeds {
+        1 => format!("{label} (1 seed)"),
+        n => format!("{label} ({n} seeds)"),
+    }
 }
 
 /// The smoothed mean ± std curve of a group.
@@ -494,16 +505,43 @@ pub fn curve(label: &str, runs: &[&Run], smoothing: usize) -> Curve {
         std.push(s);
     }
     Curve {
-        label: match runs.len() {
-            1 => format!("{label} (1 seed)"),
-            n => format!("{label} ({n} seeds)"),
-        },
+        label: seeds_label(label, runs.len()),
+        x: (0..episodes).map(|i| i as f64).collect(),
         mean,
         std,
     }
 }
 
-/// Writes `table1.md`, `runs.md`, `fig4.png` and `fig5.png` into `out` from the finished runs under `dirs`.
+/// The mean action's success rate in % at each greedy evaluation, mean ± std over the group's
+/// seeds, at the episode marks every seed evaluated at; `None` when they share none.
+pub fn greedy_curve(label: &str, runs: &[&Run]) -> Option<Curve> {
+    let at = |r: &Run, mark: f64| r.greedy.iter().find(|g| g.episodes == mark).copied();
+    let (mut x, mut mean, mut std) = (Vec::new(), Vec::new(), Vec::new());
+    for g in &runs.first()?.greedy {
+        let col: Option<Vec<f64>> = runs
+            .iter()
+            .map(|r| at(r, g.episodes).map(|h| 100.0 * h.success_rate))
+            .collect();
+        if let Some(col) = col {
+            let (m, s) = mean_std(&col);
+            x.push(g.episodes);
+            mean.push(m);
+            std.push(s);
+        }
+    }
+    (!x.is_empty()).then(|| Curve {
+        label: seeds_label(label, runs.len()),
+        x,
+        mean,
+        std,
+    })
+}
+
+/// The figure of the Table I variants' greedy evaluations (not in the paper).
+pub const GREEDY_FIGURE: &str = "fig4-greedy.png";
+
+/// Writes `table1.md`, `runs.md`, `fig4.png` and `fig5.png` into `out` from the finished runs
+/// under `dirs`, and [`GREEDY_FIGURE`] when the runs logged greedy evaluations.
 /// The D_max of Table I, the smoothing and the convergence window come from the first
 /// `preset.toml` found in `out`, then in `dirs` (what `reproduce` saved), else from the paper
 /// preset (said on stderr).
@@ -549,7 +587,7 @@ pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
         _ => "+ LA-imagination".to_string(),
     };
     let none_key = g.keys().find(|k| k.0 == "none").cloned();
-    let mut fig4 = Vec::new();
+    let (mut fig4, mut greedy) = (Vec::new(), Vec::new());
     for v in ["none", "static", "la"] {
         let key = if v == "none" {
             none_key.clone()
@@ -558,6 +596,7 @@ pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
         };
         if let Some(r) = key.and_then(|k| g.get(&k)) {
             fig4.push(curve(&label(v), r, preset.smoothing));
+            greedy.extend(greedy_curve(&label(v), r));
         }
     }
     let mut fig5 = Vec::new();
@@ -573,12 +612,21 @@ pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
         "Fig. 4: episode return, {}-episode moving average, mean ± 1 std",
         preset.smoothing
     );
-    crate::plot::curves(&out.join("fig4.png"), &title4, &fig4)?;
+    let y_return = "extrinsic return per episode";
+    crate::plot::curves(&out.join("fig4.png"), &title4, y_return, &fig4)?;
+    if !greedy.is_empty() {
+        crate::plot::curves(
+            &out.join(GREEDY_FIGURE),
+            "The mean action's success in the greedy evaluations, mean ± 1 std",
+            "success rate of the mean action (%)",
+            &greedy,
+        )?;
+    }
     let title5 = format!(
         "Fig. 5: LA-imagination by D_max, {}-episode moving average",
         preset.smoothing
     );
-    crate::plot::curves(&out.join("fig5.png"), &title5, &fig5)?;
+    crate::plot::curves(&out.join("fig5.png"), &title5, y_return, &fig5)?;
     Ok(ReportSummary {
         runs: runs.len(),
         table,
@@ -710,6 +758,10 @@ mod tests {
         assert!((rm + 0.5).abs() < 1e-12);
         let unlogged = run(3, Vec::new());
         assert!(scores(&[&a, &unlogged], 2).greedy.is_none());
+        // The curve: only the marks both seeds evaluated at (100: 20% in both).
+        let c = greedy_curve("x", &[&a, &b]).unwrap();
+        assert_eq!((c.x, c.mean, c.std), (vec![100.0], vec![20.0], vec![0.0]));
+        assert!(greedy_curve("x", &[&a, &unlogged]).is_none());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

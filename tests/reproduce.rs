@@ -72,6 +72,7 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     }
     assert!(png_size(&dir.join("fig4.png")).0 > 100);
     assert!(png_size(&dir.join("fig5.png")).0 > 100);
+    assert!(png_size(&dir.join(lagrasp::report::GREEDY_FIGURE)).0 > 100);
     // runs.md: a header, its rule, and one row per run.
     let per_run = std::fs::read_to_string(dir.join("runs.md")).unwrap();
     assert_eq!(per_run.lines().count(), 2 + 8, "{per_run}");
