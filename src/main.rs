@@ -411,6 +411,9 @@ fn main() -> Result<()> {
                     100.0 * s.success_rate,
                     s.itm_nodes
                 );
+                if let (Some(g), Some(r)) = (s.greedy_success_rate, s.greedy_mean_return) {
+                    println!("mean action in the last greedy evaluation: success {:.1}%, mean return {r:.3}", 100.0 * g);
+                }
             }
         }
         Cmd::Render {

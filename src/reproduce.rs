@@ -374,8 +374,11 @@ fn run_one(
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
     if verbose {
+        let greedy = summary.greedy_success_rate.map_or(String::new(), |g| {
+            format!(", mean action {:.0}% success", 100.0 * g)
+        });
         eprintln!(
-            "reproduce: finished {} ({} episodes, mean return {:.3}, {:.0} s)",
+            "reproduce: finished {} ({} episodes, mean return {:.3}{greedy}, {:.0} s)",
             spec.name(),
             summary.episodes,
             summary.mean_ext_return,

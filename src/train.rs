@@ -866,6 +866,10 @@ pub struct TrainSummary {
     pub mean_ext_return: f64,
     pub success_rate: f64,
     pub itm_nodes: usize,
+    /// The mean action's success rate and mean return in the run's last greedy evaluation
+    /// (`eval.csv`), when it made one.
+    pub greedy_success_rate: Option<f64>,
+    pub greedy_mean_return: Option<f64>,
 }
 
 /// How [`run`] runs.
@@ -1027,7 +1031,25 @@ fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
         sum_ret += f[2].parse::<f64>().unwrap_or(f64::NAN);
         successes += (f[4] == "1") as usize;
     }
+    // The last row of eval.csv ([`EVAL_HEADER`]: success_rate is field 2, mean_return 4).
+    let last_eval = std::fs::read_to_string(out.join("eval.csv"))
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .skip(1)
+                .filter(|l| !l.is_empty())
+                .last()
+                .map(str::to_string)
+        });
+    let field = |k: usize| {
+        last_eval
+            .as_deref()
+            .and_then(|l| l.split(',').nth(k))
+            .and_then(|v| v.parse().ok())
+    };
     Ok(TrainSummary {
+        greedy_success_rate: field(2),
+        greedy_mean_return: field(4),
         episodes: n,
         env_steps: t.env_steps,
         wall_s: t.wall_s(),

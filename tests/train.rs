@@ -54,6 +54,12 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     );
     assert_eq!(s.episodes, 8);
     assert!(s.env_steps >= 8, "{s:?}");
+    // eval.csv's last row (evaluations after 4 and 8 episodes).
+    let evals = read_csv(&dir.join("eval.csv"));
+    assert_eq!(evals.len(), 2, "{evals:?}");
+    let last = evals.last().unwrap();
+    assert_eq!(s.greedy_success_rate, Some(last[2].parse().unwrap()));
+    assert_eq!(s.greedy_mean_return, Some(last[4].parse().unwrap()));
     let back = TrainConfig::load(&dir.join("config.toml")).unwrap();
     assert_eq!(back, cfg);
     let rows = read_csv(&dir.join("metrics.csv"));
