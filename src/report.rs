@@ -65,6 +65,9 @@ pub struct LearnerEnd {
     /// `latent_critic_loss`: the critic's TD loss on B_latent (it grows without bound when the
     /// critic diverges on imagined transitions).
     pub latent_critic_loss: f64,
+    /// `latent_live`: the share of φ's 16 units above 0 for some frame (a ReLU unit that is 0
+    /// for every frame is dead: it carries nothing and gets no gradient).
+    pub latent_live: f64,
 }
 
 /// The `metrics.csv` columns of one episode that the per-run table reads.
@@ -205,12 +208,17 @@ fn read_learner_end(path: &Path) -> Option<LearnerEnd> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next()?.split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name);
-    let (cv, lc) = (col("latent_cv")?, col("latent_critic_loss")?);
+    let (cv, lc, live) = (
+        col("latent_cv")?,
+        col("latent_critic_loss")?,
+        col("latent_live")?,
+    );
     let last: Vec<&str> = lines.rfind(|l| !l.is_empty())?.split(',').collect();
     let value = |k: usize| last.get(k).and_then(|v| v.parse::<f64>().ok());
     Some(LearnerEnd {
         latent_cv: value(cv)?,
         latent_critic_loss: value(lc)?,
+        latent_live: value(live)?,
     })
 }
 
@@ -424,15 +432,15 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
 /// One row per run, sorted by (variant, D_max, seed): its learning speed and convergence (the
 /// figures Table I averages), and over the last `window` episodes the success and topple rates,
 /// the mean episode length, r_int per real step, imagined transitions per real step, the ITM's
-/// nodes at the end, the learner's [`LearnerEnd`], and the mean action's success and return in
+/// nodes at the end, the learner's [`LearnerEnd`] (live φ units of 16), and the mean action's success and return in
 /// its last greedy evaluation (— when not logged).
 pub fn runs_table(runs: &[Run], window: usize) -> String {
     let mut t = format!(
         "| run | learning speed | convergence | last {window}: success | topple | steps per \
-         episode | r_int per step | imagined per step | ITM nodes at the end | φ spread \
-         (latent_cv) at the end | latent critic loss at the end | mean action at the end: \
-         success (return) |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|\n"
+         episode | r_int per step | imagined per step | ITM nodes at the end | live φ units \
+         at the end | φ spread (latent_cv) at the end | latent critic loss at the end | mean \
+         action at the end: success (return) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
         for r in group {
@@ -445,8 +453,12 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                 |f: fn(&Episode) -> f64| last.iter().map(f).sum::<f64>() / steps.max(1.0);
             let share =
                 |f: fn(&Episode) -> bool| 100.0 * last.iter().filter(|e| f(e)).count() as f64 / k;
-            let (cv, lc) = r.end.map_or(("—".into(), "—".into()), |e| {
+            let (live, cv, lc) = r.end.map_or(("—".into(), "—".into(), "—".into()), |e| {
                 (
+                    format!(
+                        "{:.0}",
+                        e.latent_live * crate::world_model::LATENT_DIM as f64
+                    ),
                     format!("{:.2e}", e.latent_cv),
                     format!("{:.3}", e.latent_critic_loss),
                 )
@@ -455,7 +467,7 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                 format!("{:.0}% ({:+.2})", 100.0 * g.success_rate, g.mean_return)
             });
             t.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} | {cv} | {lc} | {greedy} |\n",
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} | {live} | {cv} | {lc} | {greedy} |\n",
                 r.dir.file_name().map_or_else(
                     || r.dir.display().to_string(),
                     |f| f.to_string_lossy().into_owned()
@@ -680,6 +692,7 @@ mod tests {
             end: Some(LearnerEnd {
                 latent_cv: 0.0123,
                 latent_critic_loss: 697.25,
+                latent_live: 0.3125,
             }),
             greedy: vec![
                 Greedy {
@@ -705,8 +718,8 @@ mod tests {
         assert_eq!(
             rows,
             [
-                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | 1.23e-2 | 697.250 | 62% (+3.50) |",
-                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | — | — | — |",
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) |",
+                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | — | — | — | — |",
             ]
         );
     }
@@ -774,14 +787,15 @@ mod tests {
         let path = dir.join("losses.csv");
         std::fs::write(
             &path,
-            "env_steps,rec_loss,latent_critic_loss,latent_cv\n8,,0.5,0.02\n16,3.0,7.5,1e-9\n",
+            "env_steps,rec_loss,latent_critic_loss,latent_live,latent_cv\n8,,0.5,0.5,0.02\n16,3.0,7.5,0.25,1e-9\n",
         )
         .unwrap();
         assert_eq!(
             read_learner_end(&path),
             Some(LearnerEnd {
                 latent_cv: 1e-9,
-                latent_critic_loss: 7.5
+                latent_critic_loss: 7.5,
+                latent_live: 0.25,
             })
         );
         std::fs::write(&path, "env_steps,rec_loss\n8,1.0\n").unwrap();
