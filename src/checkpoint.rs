@@ -50,9 +50,9 @@ pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
 /// config gained `actor_out_init` and `rec_reduction`, and the trainer's loss sums their window
 /// (files of version 1 are refused by name, not misread). Version 3: the trainer's state split
 /// its RNG into an action stream and a replay stream, and its config gained the greedy
-/// evaluation's fields; a kind whose payload did not change may still read older files
-/// ([`load_since`]).
-pub const FORMAT_VERSION: u32 = 3;
+/// evaluation's fields. Version 4: the trainer's config gained `latent_bias_init`. A kind whose
+/// payload did not change may still read older files ([`load_since`]).
+pub const FORMAT_VERSION: u32 = 4;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.
@@ -413,7 +413,7 @@ mod tests {
                     b[8..12].copy_from_slice(&7u32.to_le_bytes());
                     b
                 },
-                "format version 7; this build reads version 3",
+                "format version 7; this build reads version 4",
             ),
         ];
         for (bytes, want) in cases {
@@ -443,16 +443,15 @@ mod tests {
         let back: Thing = load_since(&p, Thing::KIND, FORMAT_VERSION - 1).unwrap();
         assert_eq!((back.raw, back.n), (thing().raw, thing().n));
         let e = format!("{:#}", load::<Thing>(&p, Thing::KIND).unwrap_err());
-        assert!(
-            e.contains("this build reads version 3 of a `thing` file"),
-            "{e}"
-        );
+        let want = format!("this build reads version {FORMAT_VERSION} of a `thing` file");
+        assert!(e.contains(&want), "{e}");
         with_version(FORMAT_VERSION - 2);
         let e = format!(
             "{:#}",
             load_since::<Thing>(&p, Thing::KIND, FORMAT_VERSION - 1).unwrap_err()
         );
-        assert!(e.contains("reads versions 2-3"), "{e}");
+        let want = format!("reads versions {}-{FORMAT_VERSION}", FORMAT_VERSION - 1);
+        assert!(e.contains(&want), "{e}");
     }
 
     /// Serialises half-way, then fails.

@@ -58,6 +58,15 @@ pub struct TrainConfig {
     /// in [−1, 1] (the range §V names), rewards the steps more interesting than usual and
     /// leaves the value of simply staying alive at ≈ 0.
     pub intrinsic_centering: u64,
+    /// The initial bias of every unit of φ's dense layer (the encoder's last, ReLU). Not in the
+    /// paper, which gives no initialisation; burn draws these biases from U(±1/√8192) ≈
+    /// ±0.011. Measured (docs/RESULTS.md): with burn's draw φ starts at ≈ 0.02 with an across-
+    /// frame spread of ≈ 4e-4, and the first ~25 autoencoder updates push 6-10 of the 16 units
+    /// below 0 for every frame, where a ReLU unit gets no gradient and stays dead; a learning-
+    /// rate warm-up and He initialisation did not prevent it, a bias of 1.0 did (14-16 units
+    /// alive after 500 updates). Goodfellow et al. (2016, §6.3.1) advise a positive bias so
+    /// that ReLU units start active.
+    pub latent_bias_init: f32,
     /// Checkpoint every K finished episodes (and at the end).
     pub checkpoint_every: usize,
     /// Greedy evaluation every K finished episodes (0 = none). Not in the paper: the actor's
@@ -92,6 +101,7 @@ impl Default for TrainConfig {
             random_steps: 0,
             intrinsic_weight: 1.0,
             intrinsic_centering: 0,
+            latent_bias_init: 1.0,
             checkpoint_every: 100,
             eval_every: 100,
             eval_episodes: 50,
@@ -143,6 +153,10 @@ impl TrainConfig {
         ensure!(
             self.checkpoint_every >= 1,
             "`checkpoint_every` must be >= 1"
+        );
+        ensure!(
+            self.latent_bias_init.is_finite() && self.latent_bias_init.abs() <= 100.0,
+            "`latent_bias_init` must be finite and in [-100, 100]"
         );
         ensure!(
             self.eval_every == 0 || self.eval_episodes >= 1,

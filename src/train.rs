@@ -213,8 +213,8 @@ const CHECKPOINT_KIND: &str = "trainer";
 /// The policy file of a run directory: the networks alone, small, for `eval` and `render`.
 pub const POLICY_FILE: &str = "policy.bin";
 
-/// The oldest checkpoint format version whose `policy.bin` layout is [`PolicyFile`]'s (version
-/// 3 changed only the trainer's state), so `eval` reads the policies of older runs.
+/// The oldest checkpoint format version whose `policy.bin` layout is [`PolicyFile`]'s (versions
+/// 3 and 4 changed only the trainer's state), so `eval` reads the policies of older runs.
 const POLICY_SINCE_VERSION: u32 = 2;
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -295,10 +295,12 @@ impl Trainer {
         let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::new(scene, n, cfg.seed, threads)?;
         let mut renderer = Renderer::new(device, scene)?;
-        let learner = Learner::new(
+        let mut nets = Learner::initial_networks(&cfg.cacla, cfg.seed);
+        nets.init_latent_bias(cfg.latent_bias_init);
+        let learner = Learner::with_networks(
             cfg.cacla.clone(),
             &LearnerBackend::for_device(device)?,
-            cfg.seed,
+            &nets,
         )?;
         let world_model = WorldModel::new(cfg.world_model.clone(), cfg.seed)?;
         let imagination = Imagination::new(cfg.variant, &cfg.world_model, n, cfg.seed);

@@ -196,9 +196,15 @@ impl Learner {
     /// Fresh networks on `backend`: [`super::burn_learner::initial_networks`]`(seed)`, with the
     /// actor's output layer redrawn from U(-b, b), b = [`CaclaConfig::actor_out_init`].
     pub fn new(cfg: CaclaConfig, backend: &LearnerBackend, seed: u64) -> Result<Self> {
+        let n = Self::initial_networks(&cfg, seed);
+        Self::with_networks(cfg, backend, &n)
+    }
+
+    /// The networks [`Self::new`] starts from.
+    pub fn initial_networks(cfg: &CaclaConfig, seed: u64) -> Networks {
         let mut n = super::burn_learner::initial_networks(seed);
         n.init_actor_output(cfg.actor_out_init, seed);
-        Self::with_networks(cfg, backend, &n)
+        n
     }
 
     /// A learner with the given networks and fresh optimisers (a policy loaded for `eval`).

@@ -149,6 +149,14 @@ impl Networks {
         }
     }
 
+    /// Sets every bias of the encoder's dense layer (φ's pre-activation) to `b`, in the
+    /// networks and their target copy.
+    pub fn init_latent_bias(&mut self, b: f32) {
+        let r = NET_OFF[t::EFB]..NET_OFF[t::EFB + 1];
+        self.net[r.clone()].fill(b);
+        self.target[r].fill(b);
+    }
+
     /// Checks the sizes (a checkpoint from another layout must not load).
     pub fn check(&self) -> Result<()> {
         let want = [
@@ -1048,6 +1056,22 @@ mod tests {
             assert!((t - want).abs() < 1e-6, "{t} vs {want}");
         }
         assert_eq!(l.nets.net, online, "the online network must not move");
+    }
+
+    /// `init_latent_bias` sets φ's 16 biases, in the networks and the target, and nothing else.
+    #[test]
+    fn latent_bias_init_sets_the_dense_layers_biases_only() {
+        let n0 = crate::agent::burn_learner::initial_networks(3);
+        let mut n = n0.clone();
+        n.init_latent_bias(1.0);
+        let r = NET_OFF[t::EFB]..NET_OFF[t::EFB + 1];
+        assert_eq!(r.len(), LATENT);
+        for (v, v0) in [(&n.net, &n0.net), (&n.target, &n0.target)] {
+            assert!(v[r.clone()].iter().all(|&b| b == 1.0));
+            assert_eq!(v[..r.start], v0[..r.start]);
+            assert_eq!(v[r.end..], v0[r.end..]);
+        }
+        assert_eq!(n.actor, n0.actor);
     }
 
     /// Adam's first step moves every parameter with a gradient by ~lr against its sign
