@@ -1,5 +1,8 @@
 //! `lagrasp eval`: run a policy for a number of episodes and summarise them.
 
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64;
 use serde::Serialize;
 
 use crate::agent::cacla::Learner;
@@ -55,6 +58,34 @@ impl EvalPolicy {
             }
         }
         Ok(())
+    }
+}
+
+/// §V's exploration around any policy: a ← clip(a + N(0, σ²), −1, 1) per component, from one
+/// seeded stream (`eval --noise σ`: what a policy is worth under the training behaviour's
+/// noise, σ = 0.35 in §V).
+pub struct ActionNoise {
+    sigma: f32,
+    rng: Pcg64,
+}
+
+impl ActionNoise {
+    pub fn new(sigma: f32, seed: u64) -> Self {
+        Self {
+            sigma,
+            rng: Pcg64::seed_from_u64(crate::sim::env_seed(seed ^ 0x6E6F_6973_6531, 0)),
+        }
+    }
+
+    /// Adds the noise to every component of `actions` (nothing when σ = 0).
+    pub fn apply(&mut self, actions: &mut [[f32; 2]]) {
+        if self.sigma == 0.0 {
+            return;
+        }
+        for a in actions.iter_mut().flatten() {
+            let z: f32 = StandardNormal.sample(&mut self.rng);
+            *a = (*a + self.sigma * z).clamp(-1.0, 1.0);
+        }
     }
 }
 
@@ -140,4 +171,28 @@ pub fn run_episodes_with(
         }
     }
     Ok(per_env.into_iter().flatten().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn action_noise_is_seeded_clipped_and_off_at_zero() {
+        let base = vec![[0.0f32, 0.9]; 64];
+        let noisy = |sigma: f32, seed: u64| {
+            let mut a = base.clone();
+            ActionNoise::new(sigma, seed).apply(&mut a);
+            a
+        };
+        assert_eq!(noisy(0.0, 1), base);
+        let a = noisy(0.35, 1);
+        assert_eq!(a, noisy(0.35, 1), "seeded");
+        assert_ne!(a, noisy(0.35, 2));
+        assert!(a.iter().flatten().all(|x| (-1.0..=1.0).contains(x)));
+        // Near the bound some draws clip at 1; the others spread around the action.
+        assert!(a.iter().any(|x| x[1] == 1.0) && a.iter().any(|x| x[1] < 0.9));
+        let mean = a.iter().map(|x| x[0] as f64).sum::<f64>() / 64.0;
+        assert!(mean.abs() < 0.15, "{mean}");
+    }
 }

@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use lagrasp::eval::{run_episodes, EvalPolicy, EvalSummary};
+use lagrasp::eval::{run_episodes_with, ActionNoise, EvalPolicy, EvalSummary};
 use lagrasp::gpu::{ComputeDevice, DeviceChoice};
 use lagrasp::policy::BaselinePolicy;
 use lagrasp::render::{save_grid_png, Renderer, FRAME_LEN};
@@ -103,6 +103,10 @@ enum Cmd {
         episodes: usize,
         #[arg(long, default_value_t = 8)]
         envs: usize,
+        /// σ of Gaussian noise added to every action, clipped to [-1, 1] (§V's exploration:
+        /// 0.35): what the policy is worth under the training behaviour's noise.
+        #[arg(long, default_value_t = 0.0)]
+        noise: f32,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -510,19 +514,29 @@ fn main() -> Result<()> {
             policy,
             episodes,
             envs,
+            noise,
             json,
         } => {
+            anyhow::ensure!(
+                noise.is_finite() && noise >= 0.0,
+                "--noise must be finite and >= 0, got {noise}"
+            );
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let dev = device.resolve()?;
             let mut pol = EvalPolicy::parse(&policy, envs, common.seed, &scene, &dev)?;
+            let mut noise = ActionNoise::new(noise, common.seed);
             let t0 = std::time::Instant::now();
-            let records = run_episodes(
+            let records = run_episodes_with(
                 &scene,
-                &mut pol,
                 episodes,
                 envs,
                 common.seed,
                 threads_or_all(common.threads),
+                |env, out| {
+                    pol.act(env, out)?;
+                    noise.apply(out);
+                    Ok(())
+                },
             )?;
             let s = EvalSummary::from_records(&records);
             if json {
