@@ -95,8 +95,10 @@ impl Preset {
         }
     }
 
-    /// Sized for this 2-core machine with `--jobs 2` (not yet timed end to end with these
-    /// settings): 3 seeds, 800 episodes per run (18 runs, 8% of the paper's 10K), the paper's
+    /// Sized for this 2-core machine with `--jobs 2`: 3 seeds, 800 episodes per run (18 runs,
+    /// 8% of the paper's 10K; session 5 ran all 18 in about 2 h 50 min, but a run that parks
+    /// the hand plays 50-step episodes and takes ~3 times as long: 2,654 s against 928 s for
+    /// `none`, seed 1, in session 6), the paper's
     /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
     /// real transition, 10 local-model steps), and three deviations from the paper's settings:
     /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
