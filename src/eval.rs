@@ -1,7 +1,6 @@
 //! `lagrasp eval`: run a policy for a number of episodes and summarise them.
 
 use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
 use serde::Serialize;
 
@@ -82,9 +81,8 @@ impl ActionNoise {
         if self.sigma == 0.0 {
             return;
         }
-        for a in actions.iter_mut().flatten() {
-            let z: f32 = StandardNormal.sample(&mut self.rng);
-            *a = (*a + self.sigma * z).clamp(-1.0, 1.0);
+        for a in actions {
+            *a = crate::policy::explore(a, self.sigma, &mut self.rng);
         }
     }
 }

@@ -24,7 +24,6 @@
 //! the paper's M_n and R_n predict no termination.
 
 use rand::{Rng, SeedableRng};
-use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
@@ -236,12 +235,7 @@ impl Imagination {
 
     /// a ~ π(φ): the actor's output plus N(0, σ²) noise per component, clipped to [-1, 1].
     fn sample_action(&mut self, e: usize, mean: &Action) -> Action {
-        let rng = &mut self.rngs[e];
-        let sigma = self.actor_sigma;
-        std::array::from_fn(|k| {
-            let z: f32 = rng.sample(StandardNormal);
-            (mean[k] + sigma * z).clamp(-1.0, 1.0)
-        })
+        crate::policy::explore(mean, self.actor_sigma, &mut self.rngs[e])
     }
 }
 

@@ -1,13 +1,25 @@
-//! Baseline policies for `eval`: the scripted oracle and uniform random actions.
+//! Baseline policies for `eval`: the scripted oracle and uniform random actions; and π's
+//! Gaussian exploration around any action ([`explore`]), which training, imagination and
+//! `eval --noise` share.
 //!
 //! The scripted policy reads privileged state (where the glass is), which the learner never
 //! sees: it turns the shoulder until the hand centre is at the glass, then closes the hand.
 //! It is the proof that the task is solvable in this physics.
 
 use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
 use crate::sim::{env_seed, PrivilegedState, VecEnv};
+
+/// a ~ π: `mean` plus N(0, σ²) noise per component (§IV-A, §V: σ = 0.35), clipped to [-1, 1]
+/// (PAPER-NOTES); the components' draws come from `rng` in order.
+pub fn explore(mean: &[f32; 2], sigma: f32, rng: &mut impl Rng) -> [f32; 2] {
+    std::array::from_fn(|k| {
+        let z: f32 = rng.sample(StandardNormal);
+        (mean[k] + sigma * z).clamp(-1.0, 1.0)
+    })
+}
 
 /// Angle error [deg] below which the scripted policy closes the hand.
 pub const SCRIPTED_CLOSE_TOLERANCE_DEG: f32 = 1.0;

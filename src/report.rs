@@ -25,6 +25,8 @@ use anyhow::{Context, Result};
 use crate::config::TrainConfig;
 use crate::imagination::ImaginationKind;
 use crate::reproduce::{Preset, DONE_FILE};
+pub use crate::train::Greedy;
+use crate::train::{read_csv_columns, read_greedy};
 
 /// The paper's Table I (10K episodes, 5 seeds): (learning speed, convergence) of Deep ICAC,
 /// + static imagination, + LA-imagination.
@@ -46,14 +48,6 @@ pub struct Run {
     pub end: Option<LearnerEnd>,
     /// Its greedy evaluations in order (`eval.csv`; empty when it logged none).
     pub greedy: Vec<Greedy>,
-}
-
-/// One `eval.csv` row: the mean action's episodes after `episodes` training episodes.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Greedy {
-    pub episodes: f64,
-    pub success_rate: f64,
-    pub mean_return: f64,
 }
 
 /// The last `losses.csv` row's signs of a learner that went blind or diverged.
@@ -158,15 +152,7 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
 fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .with_context(|| format!("{} has no `{name}` column", path.display()))
-    };
-    let c = [
+    let columns = [
         "episode",
         "ext_return",
         "success",
@@ -175,28 +161,21 @@ fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
         "int_return",
         "imagined",
         "itm_nodes",
-    ]
-    .map(col)
-    .into_iter()
-    .collect::<Result<Vec<usize>>>()?;
-    let mut rows = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let f: Vec<&str> = line.split(',').collect();
-        let parse = |k: usize| -> Result<f64> {
-            f.get(c[k]).and_then(|v| v.parse().ok()).with_context(|| {
-                format!("{} line {}: bad field {}", path.display(), i + 2, c[k] + 1)
-            })
-        };
-        let e = Episode {
-            success: parse(2)? != 0.0,
-            toppled: parse(3)? != 0.0,
-            steps: parse(4)?,
-            int_return: parse(5)?,
-            imagined: parse(6)?,
-            itm_nodes: parse(7)?,
-        };
-        rows.push((parse(0)? as u64, parse(1)?, e));
-    }
+    ];
+    let mut rows: Vec<(u64, f64, Episode)> = read_csv_columns(path, &text, &columns)?
+        .into_iter()
+        .map(|v| {
+            let e = Episode {
+                success: v[2] != 0.0,
+                toppled: v[3] != 0.0,
+                steps: v[4],
+                int_return: v[5],
+                imagined: v[6],
+                itm_nodes: v[7],
+            };
+            (v[0] as u64, v[1], e)
+        })
+        .collect();
     rows.sort_by_key(|r| r.0);
     Ok(rows.into_iter().map(|r| (r.1, r.2)).unzip())
 }
@@ -220,41 +199,6 @@ fn read_learner_end(path: &Path) -> Option<LearnerEnd> {
         latent_critic_loss: value(lc)?,
         latent_live: value(live)?,
     })
-}
-
-/// The rows of an `eval.csv` (none when the file is absent: runs of older versions).
-fn read_greedy(path: &Path) -> Result<Vec<Greedy>> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(Vec::new());
-    };
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let c = ["episodes", "success_rate", "mean_return"]
-        .map(|name| {
-            header
-                .iter()
-                .position(|h| *h == name)
-                .with_context(|| format!("{} has no `{name}` column", path.display()))
-        })
-        .into_iter()
-        .collect::<Result<Vec<usize>>>()?;
-    lines
-        .enumerate()
-        .filter(|(_, l)| !l.is_empty())
-        .map(|(i, line)| {
-            let f: Vec<&str> = line.split(',').collect();
-            let parse = |k: usize| -> Result<f64> {
-                f.get(c[k]).and_then(|v| v.parse().ok()).with_context(|| {
-                    format!("{} line {}: bad field {}", path.display(), i + 2, c[k] + 1)
-                })
-            };
-            Ok(Greedy {
-                episodes: parse(0)?,
-                success_rate: parse(1)?,
-                mean_return: parse(2)?,
-            })
-        })
-        .collect()
 }
 
 /// Mean and sample standard deviation (0 for one value).

@@ -24,7 +24,6 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
-use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
 use crate::agent::cacla::{LatentBatch, Learner, LearnerBackend, PixelBatch};
@@ -481,12 +480,7 @@ impl Trainer {
             let mean = self.learner.act_mean(&phi)?;
             let sigma = self.cfg.exploration_sigma;
             mean.iter()
-                .map(|m| {
-                    std::array::from_fn(|k| {
-                        let z: f32 = self.action_rng.sample(StandardNormal);
-                        (m[k] + sigma * z).clamp(-1.0, 1.0)
-                    })
-                })
+                .map(|m| crate::policy::explore(m, sigma, &mut self.action_rng))
                 .collect()
         };
 
@@ -735,6 +729,61 @@ fn read_beyond(dir: &Path) -> Result<Vec<(usize, String)>> {
                 .and_then(|f| f.parse().ok())
                 .with_context(|| format!("{} line {}: no episode index", p.display(), i + 1))?;
             Ok((e, l.to_string()))
+        })
+        .collect()
+}
+
+/// One `eval.csv` row: the mean action's episodes after `episodes` training episodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Greedy {
+    pub episodes: f64,
+    pub success_rate: f64,
+    pub mean_return: f64,
+}
+
+/// The rows of an `eval.csv` (none when the file is absent: runs of older versions).
+pub fn read_greedy(path: &Path) -> Result<Vec<Greedy>> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(Vec::new());
+    };
+    let rows = read_csv_columns(path, &text, &["episodes", "success_rate", "mean_return"])?;
+    Ok(rows
+        .into_iter()
+        .map(|v| Greedy {
+            episodes: v[0],
+            success_rate: v[1],
+            mean_return: v[2],
+        })
+        .collect())
+}
+
+/// The numeric columns `names` (found by the header's names) of every non-empty data row of
+/// the CSV `text` read from `path`, in file order. Errors name the file and the missing column,
+/// or the line and field that does not parse.
+pub fn read_csv_columns(path: &Path, text: &str, names: &[&str]) -> Result<Vec<Vec<f64>>> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let c = names
+        .iter()
+        .map(|name| {
+            header
+                .iter()
+                .position(|h| h == name)
+                .with_context(|| format!("{} has no `{name}` column", path.display()))
+        })
+        .collect::<Result<Vec<usize>>>()?;
+    lines
+        .enumerate()
+        .filter(|(_, l)| !l.is_empty())
+        .map(|(i, line)| {
+            let f: Vec<&str> = line.split(',').collect();
+            c.iter()
+                .map(|&k| {
+                    f.get(k).and_then(|v| v.parse().ok()).with_context(|| {
+                        format!("{} line {}: bad field {}", path.display(), i + 2, k + 1)
+                    })
+                })
+                .collect()
         })
         .collect()
 }
@@ -1033,25 +1082,13 @@ fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
         sum_ret += f[2].parse::<f64>().unwrap_or(f64::NAN);
         successes += (f[4] == "1") as usize;
     }
-    // The last row of eval.csv ([`EVAL_HEADER`]: success_rate is field 2, mean_return 4).
-    let last_eval = std::fs::read_to_string(out.join("eval.csv"))
+    // The last greedy evaluation (a missing or unreadable eval.csv: none).
+    let last_eval = read_greedy(&out.join("eval.csv"))
         .ok()
-        .and_then(|t| {
-            t.lines()
-                .skip(1)
-                .filter(|l| !l.is_empty())
-                .last()
-                .map(str::to_string)
-        });
-    let field = |k: usize| {
-        last_eval
-            .as_deref()
-            .and_then(|l| l.split(',').nth(k))
-            .and_then(|v| v.parse().ok())
-    };
+        .and_then(|g| g.last().copied());
     Ok(TrainSummary {
-        greedy_success_rate: field(2),
-        greedy_mean_return: field(4),
+        greedy_success_rate: last_eval.map(|g| g.success_rate),
+        greedy_mean_return: last_eval.map(|g| g.mean_return),
         episodes: n,
         env_steps: t.env_steps,
         wall_s: t.wall_s(),
