@@ -142,7 +142,7 @@ enum Cmd {
         /// Runs at once (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
-        /// Scene file (TOML); the preset's embedded scene (scenes/nico_grasp_author.toml) when
+        /// Scene file (TOML); the preset's embedded scene (scenes/nico_grasp_calibrated.toml) when
         /// absent. Saved as DIR/scene.toml.
         #[arg(long)]
         scene: Option<PathBuf>,

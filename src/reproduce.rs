@@ -5,7 +5,7 @@
 //! `DIR/runs/<name>/` (the files `lagrasp train` writes), plus `done.json` when it finished.
 //! Running the command again skips finished runs and resumes interrupted ones from their last
 //! checkpoint (a run stopped before its first checkpoint starts again); `--jobs` runs that many
-//! at once. The preset names its scene (the reproduction's is `scenes/nico_grasp_author.toml`,
+//! at once. The preset names its scene (the reproduction's is `scenes/nico_grasp_calibrated.toml`,
 //! embedded), which `--scene FILE` may replace; the scene is saved as `DIR/scene.toml`, and a
 //! later call on the same folder with another scene is refused. Afterwards [`crate::report`]
 //! writes `table1.md`, `runs.md`, `fig4.png` and `fig5.png` from the finished runs.
@@ -67,8 +67,9 @@ fn default_scene_name() -> String {
     "nico_grasp".into()
 }
 
-/// The reproduction's scene: the author code's 60° shoulder workspace (PAPER-NOTES).
-const REPRODUCTION_SCENE: &str = "nico_grasp_author";
+/// The reproduction's scene: the author code's 60° shoulder workspace (PAPER-NOTES), calibrated
+/// to §V's exploration noise (its header; sessions 1-6 used `nico_grasp_author`).
+const REPRODUCTION_SCENE: &str = "nico_grasp_calibrated";
 
 impl Preset {
     pub fn get(name: PresetName) -> Self {

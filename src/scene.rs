@@ -17,11 +17,15 @@ pub const DEFAULT_SCENE_NAME: &str = "scenes/nico_grasp.toml (embedded)";
 
 /// The scenes built into the binary, by name: the default, and the reproduction's (the default
 /// with the author code's 60° shoulder workspace; see the file's header).
-pub const EMBEDDED_SCENES: [(&str, &str); 2] = [
+pub const EMBEDDED_SCENES: [(&str, &str); 3] = [
     ("nico_grasp", DEFAULT_SCENE_TOML),
     (
         "nico_grasp_author",
         include_str!("../scenes/nico_grasp_author.toml"),
+    ),
+    (
+        "nico_grasp_calibrated",
+        include_str!("../scenes/nico_grasp_calibrated.toml"),
     ),
 ];
 
@@ -60,6 +64,22 @@ pub struct TaskSpec {
     /// `toward_start` (always back towards the episode's start angle, i.e. out of the hand's
     /// opening, so only a grip carries the glass).
     pub check_direction: CheckDirection,
+    /// What the shoulder does in a step that closes the hand (a_hand > 0; §V does not say):
+    /// `move_then_close` (a_shoulder moves it, then the hand closes, as in every scene before
+    /// this field) or `hold` (a_shoulder is ignored: the hand closes where it is, so the grasp
+    /// is a primitive of its own and exploration noise on a_shoulder cannot jerk the hand away
+    /// at the moment of closing). Absent in older scene files, which meant `move_then_close`.
+    #[serde(default)]
+    pub close_motion: CloseMotion,
+}
+
+/// See [`TaskSpec::close_motion`].
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CloseMotion {
+    #[default]
+    MoveThenClose,
+    Hold,
 }
 
 /// See [`TaskSpec::check_direction`].
@@ -227,7 +247,8 @@ impl SceneSpec {
         }
     }
 
-    /// One of [`EMBEDDED_SCENES`] by name (`nico_grasp`, `nico_grasp_author`).
+    /// One of [`EMBEDDED_SCENES`] by name (`nico_grasp`, `nico_grasp_author`,
+    /// `nico_grasp_calibrated`).
     pub fn embedded(name: &str) -> Result<Self> {
         let Some((_, text)) = EMBEDDED_SCENES.iter().find(|(n, _)| *n == name) else {
             let names: Vec<&str> = EMBEDDED_SCENES.iter().map(|(n, _)| *n).collect();
@@ -444,5 +465,36 @@ mod tests {
         assert_eq!(a, d);
         let e = SceneSpec::embedded("nico").unwrap_err().to_string();
         assert!(e.contains("nico_grasp_author"), "{e}");
+    }
+
+    #[test]
+    fn the_calibrated_scene_differs_from_the_author_scene_in_six_fields() {
+        let a = SceneSpec::embedded("nico_grasp_author").unwrap();
+        let mut c = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
+        assert_eq!(a.task.close_motion, CloseMotion::MoveThenClose);
+        assert_eq!(c.task.close_motion, CloseMotion::Hold);
+        assert!(c.hand.reach < a.hand.reach);
+        assert!(c.glass.radius > a.glass.radius);
+        c.task.close_motion = a.task.close_motion;
+        c.hand.reach = a.hand.reach;
+        c.glass.radius = a.glass.radius;
+        c.arm.link_mass = a.arm.link_mass;
+        c.camera.eye = a.camera.eye;
+        c.camera.target = a.camera.target;
+        assert_eq!(c, a);
+    }
+
+    #[test]
+    fn close_motion_defaults_to_move_then_close_and_rejects_unknown_values() {
+        let old = SceneSpec::from_toml_str(DEFAULT_SCENE_TOML, "old.toml").unwrap();
+        assert_eq!(old.task.close_motion, CloseMotion::MoveThenClose);
+        let text = DEFAULT_SCENE_TOML.replace(
+            "check_direction = ",
+            "close_motion = \"hover\"\ncheck_direction = ",
+        );
+        let err = SceneSpec::from_toml_str(&text, "bad.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("bad.toml"), "{err}");
     }
 }

@@ -6,11 +6,23 @@ use std::sync::Arc;
 use lagrasp::eval::{run_episodes, EvalPolicy};
 use lagrasp::policy::{scripted_action, BaselinePolicy};
 use lagrasp::render::cpu::CpuRenderer;
-use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML};
+use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML, EMBEDDED_SCENES};
 use lagrasp::sim::{GraspWorld, Phase, Schedule, VecEnv};
 
 fn scene() -> Arc<SceneSpec> {
     Arc::new(SceneSpec::default_scene())
+}
+
+/// The embedded scenes whose grasps must be held by contacts: the default one and the
+/// reproduction's calibrated one (its hand is at reach 0.17 m and holds still while closing).
+const GRASP_SCENES: [&str; 2] = ["nico_grasp", "nico_grasp_calibrated"];
+
+fn scene_text(name: &str) -> &'static str {
+    EMBEDDED_SCENES
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, t)| *t)
+        .unwrap()
 }
 
 /// Runs the scripted oracle on `w` until the episode ends; returns (success, trace of the
@@ -29,12 +41,30 @@ fn scripted_episode(w: &mut GraspWorld) -> (bool, Vec<lagrasp::sim::TraceRow>) {
 
 #[test]
 fn scripted_grasp_holds_the_glass_through_finger_contacts() {
-    let sc = scene();
+    // The oracle succeeds in 99.7% of the default scene's episodes and 98.3% of the calibrated
+    // one's (`lagrasp eval`, 300 episodes): of seeds 0-4, all and at least 4.
+    for (name, least) in [(GRASP_SCENES[0], 5), (GRASP_SCENES[1], 4)] {
+        let held = scripted_grasps_are_held(name);
+        assert!(
+            held >= least,
+            "{name}: {held} of 5 scripted grasps succeeded"
+        );
+    }
+}
+
+/// Checks that every successful scripted grasp of seeds 0-4 was carried by finger contacts;
+/// returns how many succeeded.
+fn scripted_grasps_are_held(name: &str) -> usize {
+    let sc = Arc::new(SceneSpec::embedded(name).unwrap());
+    let mut held = 0;
     for seed in 0..5 {
         let mut w = GraspWorld::new(sc.clone(), seed);
         let start = w.glass_centre();
         let (success, trace) = scripted_episode(&mut w);
-        assert!(success, "seed {seed}: the scripted grasp failed");
+        if !success {
+            continue;
+        }
+        held += 1;
         let check: Vec<_> = trace.iter().filter(|r| r.phase == Phase::Check).collect();
         let before = trace
             .iter()
@@ -42,33 +72,42 @@ fn scripted_grasp_holds_the_glass_through_finger_contacts() {
             .find(|r| r.phase == Phase::Close)
             .expect("the hand closed before the check");
         let last = check.last().expect("the check rotation ran");
-        // The check turned the hand (by up to 20° at reach 0.3 m) and the glass went with it
+        // The check turned the hand (by up to 20°: 0.10 m at reach 0.3 m, 0.06 m at 0.17 m) and
+        // the glass went with it
         // (it slips a little in the grip: ~70% of the hand's travel on the default scene).
         let hand_travel = before.hand_centre.distance(last.hand_centre);
         let glass_travel = before.glass.distance(last.glass);
+        // At least half the commanded arc (a held glass slows the arm), and more than the
+        // success distance minus the hand-glass height offset, so an unheld glass would fail.
+        let arc = sc.hand.reach * sc.task.check_rotation_deg.to_radians();
         assert!(
-            hand_travel > 0.05,
-            "seed {seed}: the hand moved only {hand_travel} m"
+            hand_travel > 0.5 * arc && hand_travel > 0.03,
+            "{name}, seed {seed}: the hand moved only {hand_travel} m"
         );
         assert!(
             glass_travel > 0.6 * hand_travel,
-            "seed {seed}: glass moved {glass_travel} m, hand {hand_travel} m"
+            "{name}, seed {seed}: glass moved {glass_travel} m, hand {hand_travel} m"
         );
-        assert!(last.glass.distance(start) > 0.05);
+        assert!(
+            last.glass.distance(start) > 0.4 * arc,
+            "{name}, seed {seed}: the glass ended {} m from its start",
+            last.glass.distance(start)
+        );
         // ... staying in the hand ...
         for r in &check {
             assert!(
                 r.glass.distance(r.hand_centre) < sc.task.success_distance,
-                "seed {seed}: the glass left the hand during the check"
+                "{name}, seed {seed}: the glass left the hand during the check"
             );
         }
         // ... because fingers touch it: contacts on every step of the check.
         assert!(
             check.iter().all(|r| r.finger_contacts >= 2),
-            "seed {seed}: fewer than two fingers held the glass during the check: {:?}",
+            "{name}, seed {seed}: fewer than two fingers held the glass during the check: {:?}",
             check.iter().map(|r| r.finger_contacts).collect::<Vec<_>>()
         );
     }
+    held
 }
 
 #[test]
@@ -76,17 +115,47 @@ fn without_closing_fingers_the_glass_does_not_follow() {
     // Control for the test above: the same scripted policy with fingers that stay open (the
     // close target equals the open angle) and a check that always drags out of the opening
     // never succeeds: success is not decided by anything but contacts.
-    let text = DEFAULT_SCENE_TOML
-        .replace("close_deg = 40.0", "close_deg = -16.0")
-        .replace(
-            "check_direction = \"opposite_last_move\"",
-            "check_direction = \"toward_start\"",
+    for name in GRASP_SCENES {
+        let text = scene_text(name)
+            .replace("close_deg = 40.0", "close_deg = -16.0")
+            .replace(
+                "check_direction = \"opposite_last_move\"",
+                "check_direction = \"toward_start\"",
+            );
+        assert_ne!(text, scene_text(name));
+        let sc = Arc::new(SceneSpec::from_toml_str(&text, "open-hand").unwrap());
+        for seed in 0..5 {
+            let mut w = GraspWorld::new(sc.clone(), seed);
+            let (success, _) = scripted_episode(&mut w);
+            assert!(
+                !success,
+                "{name}, seed {seed}: an open hand 'grasped' the glass"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_hold_scene_ignores_the_shoulder_action_while_the_hand_closes() {
+    // nico_grasp_calibrated's `close_motion = "hold"`: a closing step keeps the shoulder
+    // target; a step that does not close still moves it. The default scene moves in both.
+    for (name, holds) in [("nico_grasp", false), ("nico_grasp_calibrated", true)] {
+        let sc = Arc::new(SceneSpec::embedded(name).unwrap());
+        let mut w = GraspWorld::new(sc.clone(), 3);
+        // The glass far ahead, so the closing step grasps nothing and the episode goes on.
+        w.reset_with_glass(sc.arm.limits_deg[1], sc.hand.reach);
+        let t0 = w.privileged().shoulder_target_deg;
+        let o = w.step([1.0, 1.0]);
+        assert!(o.grasp_attempt && !o.done, "{name}: {o:?}");
+        let t1 = w.privileged().shoulder_target_deg;
+        let moved = (t1 - t0).abs() > 1.0;
+        assert_eq!(moved, !holds, "{name}: target {t0} -> {t1}");
+        w.step([1.0, -1.0]);
+        let t2 = w.privileged().shoulder_target_deg;
+        assert!(
+            (t2 - t1 - sc.arm.max_step_deg).abs() < 1e-3,
+            "{name}: {t1} -> {t2}"
         );
-    let sc = Arc::new(SceneSpec::from_toml_str(&text, "open-hand").unwrap());
-    for seed in 0..5 {
-        let mut w = GraspWorld::new(sc.clone(), seed);
-        let (success, _) = scripted_episode(&mut w);
-        assert!(!success, "seed {seed}: an open hand 'grasped' the glass");
     }
 }
 

@@ -18,7 +18,7 @@ use rand_pcg::Pcg64;
 use rapier3d::prelude::*;
 
 use crate::render::{Primitive, KIND_BOX, KIND_CAPSULE, KIND_CYLINDER};
-use crate::scene::{CheckDirection, SceneSpec};
+use crate::scene::{CheckDirection, CloseMotion, SceneSpec};
 
 /// What one agent step produced.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -237,7 +237,8 @@ impl GraspWorld {
 
     /// One agent step: a = (a_shoulder, a_hand) in [-1, 1]^2 (values outside are clamped, NaN
     /// counts as 0). The shoulder target moves by `max_step_deg * a_shoulder`, clamped to the
-    /// joint range, and the physics runs `steps_per_action` steps. If a_hand > 0 the hand closes
+    /// joint range (unless a_hand > 0 and the scene's `close_motion` is `hold`: then the shoulder
+    /// stays), and the physics runs `steps_per_action` steps. If a_hand > 0 the hand closes
     /// and the success test of §V runs: the shoulder turns `check_rotation_deg` opposite to its
     /// last move; the grasp succeeds if the glass-to-hand centre distance is then below
     /// `success_distance`; otherwise the hand opens and the shoulder turns back.
@@ -254,6 +255,11 @@ impl GraspWorld {
         let mut out = StepOutcome::default();
         self.episode_actions.push(action);
 
+        let closing = a_hand > 0.0;
+        let a_shoulder = match sc.task.close_motion {
+            CloseMotion::Hold if closing => 0.0,
+            _ => a_shoulder,
+        };
         let target =
             (self.shoulder_target + (sc.arm.max_step_deg * a_shoulder).to_radians()).clamp(lo, hi);
         let moved = target - self.shoulder_target;
@@ -263,7 +269,7 @@ impl GraspWorld {
         self.set_shoulder_target(target);
         self.run(sc.physics.steps_per_action, Phase::Move);
 
-        if !self.glass_toppled() && a_hand > 0.0 {
+        if !self.glass_toppled() && closing {
             out.grasp_attempt = true;
             self.set_hand(true);
             self.run(sc.physics.close_steps, Phase::Close);
