@@ -15,8 +15,9 @@ pub const DEFAULT_SCENE_TOML: &str = include_str!("../scenes/nico_grasp.toml");
 /// names it).
 pub const DEFAULT_SCENE_NAME: &str = "scenes/nico_grasp.toml (embedded)";
 
-/// The scenes built into the binary, by name: the default, and the reproduction's (the default
-/// with the author code's 60° shoulder workspace; see the file's header).
+/// The scenes built into the binary, by name: the default; the default with the author code's
+/// 60° shoulder workspace; and that workspace calibrated to §V's exploration noise, which
+/// `reproduce` runs (see each file's header).
 pub const EMBEDDED_SCENES: [(&str, &str); 3] = [
     ("nico_grasp", DEFAULT_SCENE_TOML),
     (
