@@ -49,6 +49,15 @@ pub struct TrainConfig {
     /// encoder carries no state before ~2-3K autoencoder updates, and an actor that trains on a
     /// blind critic commits to parking the hand or to a blind reflex first (docs/RESULTS.md).
     pub random_steps: u64,
+    /// Environment steps (over all N environments) before which no imagination runs (neither
+    /// `la` nor `static`); the local models and the ITM learn from the first step as always.
+    /// 0 (the paper) imagines from the first step. Not in the paper. Measured (docs/RESULTS.md,
+    /// session 7): imagining from the first steps, from local models that have barely trained
+    /// on a latent that does not yet carry state, fills B_latent with transitions that pull the
+    /// shared critic away from the real returns (pixel critic loss 3.4 against `none`'s 0.75 at
+    /// env step 120), and its gradient into the encoder killed the encoder of `la`, seed 1
+    /// (φ's spread 2e-8 from env step 144 on, conv3 0% live at the end).
+    pub imagination_starts: u64,
     /// Weight of r_int in the reward the critic learns, r = r_ext + w·(r_int − b) (ICAC: 1).
     pub intrinsic_weight: f32,
     /// Centre r_int by its running mean b over the last K real transitions (an exact mean for
@@ -99,6 +108,7 @@ impl Default for TrainConfig {
             latent_updates_per_transition: 15.0,
             learning_starts: 64,
             random_steps: 0,
+            imagination_starts: 0,
             intrinsic_weight: 1.0,
             intrinsic_centering: 0,
             latent_bias_init: 1.0,

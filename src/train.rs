@@ -540,25 +540,28 @@ impl Trainer {
             self.running[e].int_return += report.r_int[e];
         }
 
-        // 6. Imagination from (n_t, φ_t) of every environment (Algorithm 1).
-        let starts: Vec<(u32, Latent)> = (0..n).map(|e| (report.nodes[e], phi[e])).collect();
+        // 6. Imagination from (n_t, φ_t) of every environment (Algorithm 1), once
+        //    `imagination_starts` environment steps have passed.
         let mut imagined: Vec<ImaginedTransition> = Vec::new();
-        let mut actor_err = None;
-        let learner = &self.learner;
-        self.imagination.rollouts(
-            &self.world_model,
-            &starts,
-            |latents: &[Latent]| match learner.act_mean(latents) {
-                Ok(a) => a,
-                Err(e) => {
-                    actor_err = Some(e);
-                    vec![[0.0; 2]; latents.len()]
-                }
-            },
-            &mut imagined,
-        );
-        if let Some(e) = actor_err {
-            return Err(e.context("the actor failed during imagination"));
+        if self.env_steps >= self.cfg.imagination_starts {
+            let starts: Vec<(u32, Latent)> = (0..n).map(|e| (report.nodes[e], phi[e])).collect();
+            let mut actor_err = None;
+            let learner = &self.learner;
+            self.imagination.rollouts(
+                &self.world_model,
+                &starts,
+                |latents: &[Latent]| match learner.act_mean(latents) {
+                    Ok(a) => a,
+                    Err(e) => {
+                        actor_err = Some(e);
+                        vec![[0.0; 2]; latents.len()]
+                    }
+                },
+                &mut imagined,
+            );
+            if let Some(e) = actor_err {
+                return Err(e.context("the actor failed during imagination"));
+            }
         }
         for t in &imagined {
             self.running[t.env as usize].imagined += 1;

@@ -274,6 +274,42 @@ fn every_variant_of_a_seed_sees_the_same_random_warm_up() {
     let _ = std::fs::remove_dir_all(&base);
 }
 
+/// `imagination_starts`: no imagined transition before that many environment steps, and the
+/// same real episodes either way while the actions are random.
+#[test]
+fn imagination_waits_for_imagination_starts() {
+    let base = std::env::temp_dir().join(format!("lagrasp-imstart-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let sc = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
+    let dev = ComputeDevice::Cpu;
+    let outcomes = |imagination_starts: u64| {
+        let cfg = TrainConfig {
+            episodes: 8,
+            random_steps: 1_000_000,
+            imagination_starts,
+            variant: ImaginationKind::Static,
+            ..small_config(5)
+        };
+        let dir = base.join(imagination_starts.to_string());
+        lagrasp::train::run(cfg, &sc, &dev, &dir, &RunOptions::default()).unwrap();
+        let rows = read_csv(&dir.join("metrics.csv"));
+        let imagined: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
+        let eps: Vec<_> = rows
+            .into_iter()
+            .map(|r| (r[1].clone(), r[2].clone(), r[6].clone()))
+            .collect();
+        (eps, imagined)
+    };
+    let (eps_0, from_0) = outcomes(0);
+    let (eps_40, from_40) = outcomes(40);
+    let (eps_never, never) = outcomes(1_000_000);
+    assert_eq!(never, 0);
+    assert!(0 < from_40 && from_40 < from_0, "{from_40} vs {from_0}");
+    assert_eq!(eps_0, eps_40);
+    assert_eq!(eps_0, eps_never);
+    let _ = std::fs::remove_dir_all(&base);
+}
+
 /// Raising the target of a finished run (`--resume DIR --episodes N`) logs the episodes that
 /// ended past the first target, in its last lockstep, from `beyond.csv`: every episode index
 /// appears once, and those rows are the ones the first call ended.
