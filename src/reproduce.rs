@@ -101,11 +101,17 @@ impl Preset {
     /// the hand plays 50-step episodes and takes ~3 times as long: 2,654 s against 928 s for
     /// `none`, seed 1, in session 6), the paper's
     /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
-    /// real transition, 10 local-model steps), and three deviations from the paper's settings:
+    /// real transition, 10 local-model steps), and four deviations from the paper's settings:
     /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
     ///   The encoder carries no state before ~2-3K autoencoder updates, and an actor trained
     ///   on a blind critic first commits to parking the hand (Deep ICAC) or to a blind reflex
     ///   (LA) that short episodes then keep it from unlearning (docs/RESULTS.md);
+    /// - no imagination in those 3,000 steps (`imagination_starts`; since session 7). In
+    ///   `runs/reproduce-v5`, seed 1, LA and static imagined from the first steps, from barely
+    ///   trained local models on a latent that did not yet carry state; the shared critic's
+    ///   pixel loss was 3.4 against Deep ICAC's 0.75 at env step 120, and φ's spread fell to
+    ///   2e-8 by step 144 in both (LA's conv3 never recovered: it parked for the rest of the
+    ///   run). A probe of LA, seed 1, with the delay kept the encoder alive past step 4,000;
     /// - both replay buffers scaled with the episodes (×0.08: B_pixel 4.8K, B_latent 16K), so a
     ///   buffer holds the same share of a run as in the paper. At full size neither would ever
     ///   evict here, and the critic and actor would keep training on the latents of the first,
@@ -132,6 +138,7 @@ impl Preset {
                 pixel_buffer: 4_800,
                 latent_buffer: 16_000,
                 random_steps: 3_000,
+                imagination_starts: 3_000,
                 intrinsic_weight: 0.1,
                 ..TrainConfig::default()
             },
