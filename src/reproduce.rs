@@ -98,8 +98,9 @@ impl Preset {
 
     /// Sized for this 2-core machine with `--jobs 2`: 3 seeds, 800 episodes per run (18 runs,
     /// 8% of the paper's 10K; session 5 ran all 18 in about 2 h 50 min, but a run that parks
-    /// the hand plays 50-step episodes and takes ~3 times as long: 2,654 s against 928 s for
-    /// `none`, seed 1, in session 6), the paper's
+    /// the hand plays 50-step episodes and takes 2-4 times as long: on the calibrated scene in
+    /// session 7, 750-1,220 s for runs that grasp and 2,300-3,900 s for runs that park, and
+    /// Table I's 9 runs about 2 h 20 min), the paper's
     /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
     /// real transition, 10 local-model steps), and four deviations from the paper's settings:
     /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
