@@ -5,7 +5,7 @@
 //! `cargo run --release --example calibrate_scene -- SCENE.toml SIGMA EPISODES [key=value...]`,
 //! e.g. `... scenes/nico_grasp_author.toml 0.35 300 task.close_motion=hold hand.reach=0.17`.
 use lagrasp::eval::{run_episodes_with, ActionNoise, EvalSummary};
-use lagrasp::policy::BaselinePolicy;
+use lagrasp::policy::{aimed_action, BaselinePolicy};
 use lagrasp::scene::SceneSpec;
 
 /// Sets the dotted `key` (e.g. `hand.reach`) to `val`, a TOML value or else a bare string.
@@ -59,16 +59,9 @@ fn main() -> anyhow::Result<()> {
             let mut noise = ActionNoise::new(sigma, 1);
             let rec = run_episodes_with(&scene, n, 8, 1, 1, |env, out| {
                 out.clear();
-                for w in env.worlds() {
-                    let p = w.privileged();
-                    let step = w.scene().arm.max_step_deg;
-                    let err = p.glass_deg - margin - p.shoulder_deg;
-                    out.push(if err.abs() < tol {
-                        [0.0, 1.0]
-                    } else {
-                        [(err / step).clamp(-1.0, 1.0), -1.0]
-                    });
-                }
+                out.extend(env.worlds().iter().map(|w| {
+                    aimed_action(&w.privileged(), w.scene().arm.max_step_deg, margin, tol)
+                }));
                 noise.apply(out);
                 Ok(())
             })?;

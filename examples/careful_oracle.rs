@@ -3,6 +3,7 @@
 //! under σ = 0.35 than the plain oracle (36%)? docs/RESULTS.md has the figures. Usage:
 //! `cargo run --release --example careful_oracle -- SCENE.toml SIGMA`.
 use lagrasp::eval::{run_episodes_with, ActionNoise, EvalSummary};
+use lagrasp::policy::aimed_action;
 use lagrasp::scene::SceneSpec;
 
 fn main() -> anyhow::Result<()> {
@@ -14,16 +15,9 @@ fn main() -> anyhow::Result<()> {
             let mut noise = ActionNoise::new(sigma, 1);
             let rec = run_episodes_with(&scene, 300, 8, 1, 1, |env, out| {
                 out.clear();
-                for w in env.worlds() {
-                    let p = w.privileged();
-                    let step = w.scene().arm.max_step_deg;
-                    let err = p.glass_deg - margin - p.shoulder_deg;
-                    out.push(if err.abs() < tol {
-                        [0.0, 1.0]
-                    } else {
-                        [(err / step).clamp(-1.0, 1.0), -1.0]
-                    });
-                }
+                out.extend(env.worlds().iter().map(|w| {
+                    aimed_action(&w.privileged(), w.scene().arm.max_step_deg, margin, tol)
+                }));
                 noise.apply(out);
                 Ok(())
             })?;

@@ -26,8 +26,21 @@ pub const SCRIPTED_CLOSE_TOLERANCE_DEG: f32 = 1.0;
 
 /// The oracle's action: a = (a_shoulder, a_hand).
 pub fn scripted_action(p: &PrivilegedState, max_step_deg: f32) -> [f32; 2] {
-    let err = p.glass_deg - p.shoulder_deg;
-    if err.abs() < SCRIPTED_CLOSE_TOLERANCE_DEG {
+    aimed_action(p, max_step_deg, 0.0, SCRIPTED_CLOSE_TOLERANCE_DEG)
+}
+
+/// The oracle aimed `margin_deg` short of the glass: it turns the shoulder towards that aim and
+/// closes the hand once within `tol_deg` of it (the scripted oracle is margin 0, tolerance
+/// [`SCRIPTED_CLOSE_TOLERANCE_DEG`]; `examples/careful_oracle.rs` and `calibrate_scene.rs` try
+/// others under §V's noise).
+pub fn aimed_action(
+    p: &PrivilegedState,
+    max_step_deg: f32,
+    margin_deg: f32,
+    tol_deg: f32,
+) -> [f32; 2] {
+    let err = p.glass_deg - margin_deg - p.shoulder_deg;
+    if err.abs() < tol_deg {
         [0.0, 1.0]
     } else {
         [(err / max_step_deg).clamp(-1.0, 1.0), -1.0]

@@ -251,6 +251,14 @@ impl SceneSpec {
     /// One of [`EMBEDDED_SCENES`] by name (`nico_grasp`, `nico_grasp_author`,
     /// `nico_grasp_calibrated`).
     pub fn embedded(name: &str) -> Result<Self> {
+        Self::from_toml_str(
+            Self::embedded_toml(name)?,
+            &format!("scenes/{name}.toml (embedded)"),
+        )
+    }
+
+    /// The TOML text of one of [`EMBEDDED_SCENES`] by name.
+    pub fn embedded_toml(name: &str) -> Result<&'static str> {
         let Some((_, text)) = EMBEDDED_SCENES.iter().find(|(n, _)| *n == name) else {
             let names: Vec<&str> = EMBEDDED_SCENES.iter().map(|(n, _)| *n).collect();
             bail!(
@@ -258,7 +266,7 @@ impl SceneSpec {
                 names.join(", ")
             );
         };
-        Self::from_toml_str(text, &format!("scenes/{name}.toml (embedded)"))
+        Ok(text)
     }
 
     /// Parses and validates scene TOML; `origin` names the file in errors.

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use lagrasp::eval::{run_episodes, EvalPolicy};
 use lagrasp::policy::{scripted_action, BaselinePolicy};
 use lagrasp::render::cpu::CpuRenderer;
-use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML, EMBEDDED_SCENES};
+use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML};
 use lagrasp::sim::{GraspWorld, Phase, Schedule, VecEnv};
 
 fn scene() -> Arc<SceneSpec> {
@@ -16,14 +16,6 @@ fn scene() -> Arc<SceneSpec> {
 /// The embedded scenes whose grasps must be held by contacts: the default one and the
 /// reproduction's calibrated one (its hand is at reach 0.17 m and holds still while closing).
 const GRASP_SCENES: [&str; 2] = ["nico_grasp", "nico_grasp_calibrated"];
-
-fn scene_text(name: &str) -> &'static str {
-    EMBEDDED_SCENES
-        .iter()
-        .find(|(n, _)| *n == name)
-        .map(|(_, t)| *t)
-        .unwrap()
-}
 
 /// Runs the scripted oracle on `w` until the episode ends; returns (success, trace of the
 /// last step).
@@ -73,8 +65,8 @@ fn scripted_grasps_are_held(name: &str) -> usize {
             .expect("the hand closed before the check");
         let last = check.last().expect("the check rotation ran");
         // The check turned the hand (by up to 20°: 0.10 m at reach 0.3 m, 0.06 m at 0.17 m) and
-        // the glass went with it
-        // (it slips a little in the grip: ~70% of the hand's travel on the default scene).
+        // the glass went with it (it slips a little in the grip: ~70% of the hand's travel on
+        // the default scene).
         let hand_travel = before.hand_centre.distance(last.hand_centre);
         let glass_travel = before.glass.distance(last.glass);
         // At least half the commanded arc (a held glass slows the arm), and more than the
@@ -116,13 +108,14 @@ fn without_closing_fingers_the_glass_does_not_follow() {
     // close target equals the open angle) and a check that always drags out of the opening
     // never succeeds: success is not decided by anything but contacts.
     for name in GRASP_SCENES {
-        let text = scene_text(name)
+        let text = SceneSpec::embedded_toml(name)
+            .unwrap()
             .replace("close_deg = 40.0", "close_deg = -16.0")
             .replace(
                 "check_direction = \"opposite_last_move\"",
                 "check_direction = \"toward_start\"",
             );
-        assert_ne!(text, scene_text(name));
+        assert_ne!(text, SceneSpec::embedded_toml(name).unwrap());
         let sc = Arc::new(SceneSpec::from_toml_str(&text, "open-hand").unwrap());
         for seed in 0..5 {
             let mut w = GraspWorld::new(sc.clone(), seed);

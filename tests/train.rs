@@ -239,6 +239,32 @@ fn random_steps_act_without_the_actor() {
     let _ = std::fs::remove_dir_all(&base);
 }
 
+/// An 8-episode run whose actions are random throughout (`random_steps` past its end).
+fn random_warm_up_config(seed: u64) -> TrainConfig {
+    TrainConfig {
+        episodes: 8,
+        random_steps: 1_000_000,
+        ..small_config(seed)
+    }
+}
+
+/// Trains `cfg` into `dir` on the CPU; returns (env, ext_return, steps) of each episode and
+/// the imagined transitions of all of them.
+fn episodes_and_imagined(
+    cfg: TrainConfig,
+    sc: &SceneSpec,
+    dir: &std::path::Path,
+) -> (Vec<(String, String, String)>, u64) {
+    lagrasp::train::run(cfg, sc, &ComputeDevice::Cpu, dir, &RunOptions::default()).unwrap();
+    let rows = read_csv(&dir.join("metrics.csv"));
+    let imagined: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
+    let eps = rows
+        .into_iter()
+        .map(|r| (r[1].clone(), r[2].clone(), r[6].clone()))
+        .collect();
+    (eps, imagined)
+}
+
 /// Common random numbers: the behaviour's actions have a random stream of their own, so the
 /// variants of one seed act alike while the actions are random (`random_steps`), although
 /// `static` fills B_latent faster and so starts drawing PER minibatches earlier.
@@ -247,24 +273,12 @@ fn every_variant_of_a_seed_sees_the_same_random_warm_up() {
     let base = std::env::temp_dir().join(format!("lagrasp-crn-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let sc = SceneSpec::embedded("nico_grasp_author").unwrap();
-    let dev = ComputeDevice::Cpu;
     let outcomes = |variant: ImaginationKind| {
         let cfg = TrainConfig {
-            episodes: 8,
-            random_steps: 1_000_000,
             variant,
-            ..small_config(4)
+            ..random_warm_up_config(4)
         };
-        let dir = base.join(variant.name());
-        lagrasp::train::run(cfg, &sc, &dev, &dir, &RunOptions::default()).unwrap();
-        let rows = read_csv(&dir.join("metrics.csv"));
-        let imagined: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
-        // (env, ext_return, steps) of each episode.
-        let eps: Vec<_> = rows
-            .into_iter()
-            .map(|r| (r[1].clone(), r[2].clone(), r[6].clone()))
-            .collect();
-        (eps, imagined)
+        episodes_and_imagined(cfg, &sc, &base.join(variant.name()))
     };
     let (none, none_imagined) = outcomes(ImaginationKind::None);
     let (stat, stat_imagined) = outcomes(ImaginationKind::Static);
@@ -281,24 +295,13 @@ fn imagination_waits_for_imagination_starts() {
     let base = std::env::temp_dir().join(format!("lagrasp-imstart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let sc = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
-    let dev = ComputeDevice::Cpu;
     let outcomes = |imagination_starts: u64| {
         let cfg = TrainConfig {
-            episodes: 8,
-            random_steps: 1_000_000,
             imagination_starts,
             variant: ImaginationKind::Static,
-            ..small_config(5)
+            ..random_warm_up_config(5)
         };
-        let dir = base.join(imagination_starts.to_string());
-        lagrasp::train::run(cfg, &sc, &dev, &dir, &RunOptions::default()).unwrap();
-        let rows = read_csv(&dir.join("metrics.csv"));
-        let imagined: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
-        let eps: Vec<_> = rows
-            .into_iter()
-            .map(|r| (r[1].clone(), r[2].clone(), r[6].clone()))
-            .collect();
-        (eps, imagined)
+        episodes_and_imagined(cfg, &sc, &base.join(imagination_starts.to_string()))
     };
     let (eps_0, from_0) = outcomes(0);
     let (eps_40, from_40) = outcomes(40);
