@@ -51,9 +51,10 @@ pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
 /// (files of version 1 are refused by name, not misread). Version 3: the trainer's state split
 /// its RNG into an action stream and a replay stream, and its config gained the greedy
 /// evaluation's fields. Version 4: the trainer's config gained `latent_bias_init`. Version 5: it
-/// gained `imagination_starts`. A kind whose payload did not change may still read older files
+/// gained `imagination_starts`. Version 6: the world model gained φ's running scale
+/// (`e_max_units`). A kind whose payload did not change may still read older files
 /// ([`load_since`]).
-pub const FORMAT_VERSION: u32 = 5;
+pub const FORMAT_VERSION: u32 = 6;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.
@@ -414,7 +415,7 @@ mod tests {
                     b[8..12].copy_from_slice(&7u32.to_le_bytes());
                     b
                 },
-                "format version 7; this build reads version 5",
+                "format version 7; this build reads version 6",
             ),
         ];
         for (bytes, want) in cases {

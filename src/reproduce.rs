@@ -22,6 +22,7 @@ use crate::gpu::ComputeDevice;
 use crate::imagination::ImaginationKind;
 use crate::scene::SceneSpec;
 use crate::train::{RunOptions, CHECKPOINT_FILE};
+use crate::world_model::EMaxUnits;
 
 /// The marker a run writes when it finished (its [`crate::train::TrainSummary`]).
 pub const DONE_FILE: &str = "done.json";
@@ -102,7 +103,7 @@ impl Preset {
     /// session 7, 750-1,220 s for runs that grasp and 2,300-3,900 s for runs that park, and
     /// Table I's 9 runs about 2 h 20 min), the paper's
     /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
-    /// real transition, 10 local-model steps), and four deviations from the paper's settings:
+    /// real transition, 10 local-model steps), and five deviations from the paper's settings:
     /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
     ///   The encoder carries no state before ~2-3K autoencoder updates, and an actor trained
     ///   on a blind critic first commits to parking the hand (Deep ICAC) or to a blind reflex
@@ -122,10 +123,27 @@ impl Preset {
     ///   (measured: docs/RESULTS.md), so it acts as a living bonus: with γ = 0.99 and the 50-step
     ///   limit bootstrapped, staying clear of the glass is worth ≈ r_int / (1 − γ) ≈ 16-67,
     ///   more than a grasp (+10, terminal), and both a grasp and a topple end that stream. At
-    ///   weight 0.1 it is worth ≈ 2-7.
+    ///   weight 0.1 it is worth ≈ 2-7;
+    /// - e_max = 6 in units of φ's running per-unit variance (`e_max_units = latent-variance`,
+    ///   since session 8) instead of 6 in φ's own units. Our φ spreads 2-6 per unit once the
+    ///   encoder carries state, so two frames lie ≈ 300-1,000 apart (squared), and with the
+    ///   absolute 6 the ITM of `runs/reproduce-v5`'s la-d7-s2 had 1,722 nodes after 300
+    ///   episodes, ≈ 3 transitions per node, and no node reached σ = 40 predictions: LA
+    ///   imagined 0.00 per real step. A 300-episode probe of the same seed with the relative
+    ///   e_max had 84 nodes, three quarters of the transitions fell in nodes past σ, and it
+    ///   imagined 0.26 per real step (docs/RESULTS.md, session 8).
     ///
     /// Smoothing scales with the episodes (250 × 800 / 10K = 20).
     pub fn cpu() -> Self {
+        let mut base = TrainConfig {
+            pixel_buffer: 4_800,
+            latent_buffer: 16_000,
+            random_steps: 3_000,
+            imagination_starts: 3_000,
+            intrinsic_weight: 0.1,
+            ..TrainConfig::default()
+        };
+        base.world_model.e_max_units = EMaxUnits::LatentVariance;
         Self {
             name: PresetName::Cpu,
             episodes: 800,
@@ -135,14 +153,7 @@ impl Preset {
             smoothing: 20,
             convergence_window: 100,
             scene: REPRODUCTION_SCENE.into(),
-            base: TrainConfig {
-                pixel_buffer: 4_800,
-                latent_buffer: 16_000,
-                random_steps: 3_000,
-                imagination_starts: 3_000,
-                intrinsic_weight: 0.1,
-                ..TrainConfig::default()
-            },
+            base,
         }
     }
 
@@ -427,5 +438,23 @@ mod tests {
                 p.config(&r).validate().unwrap();
             }
         }
+    }
+
+    /// The paper preset keeps e_max as printed (§V: 6 in φ's units); `cpu` measures it in units of
+    /// φ's variance (its doc comment says why), for every run.
+    #[test]
+    fn only_the_cpu_preset_measures_e_max_in_latent_variance_units() {
+        let units = |p: &Preset| {
+            p.runs()
+                .iter()
+                .map(|r| p.config(r).world_model.e_max_units)
+                .collect::<Vec<_>>()
+        };
+        assert!(units(&Preset::paper())
+            .iter()
+            .all(|&u| u == EMaxUnits::Absolute));
+        let cpu = Preset::cpu();
+        assert!(units(&cpu).iter().all(|&u| u == EMaxUnits::LatentVariance));
+        assert_eq!(cpu.base.world_model.e_max, 6.0);
     }
 }

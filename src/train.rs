@@ -825,7 +825,7 @@ impl RunFiles {
             )?,
             losses: open(
                 "losses.csv",
-                "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv",
+                "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold",
             )?,
             eval: open("eval.csv", EVAL_HEADER)?,
             dir: dir.to_path_buf(),
@@ -880,9 +880,10 @@ impl RunFiles {
         let (env_steps, episodes) = (t.env_steps, t.episodes);
         let (ae, latent) = (t.losses.ae_updates, t.losses.latent_updates);
         let [rec, critic, latent_critic, actor, live, spread, cv] = t.losses.take_row();
+        let threshold = t.world_model.threshold_sq();
         writeln!(
             self.losses,
-            "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv}"
+            "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv},{threshold}"
         )?;
         Ok(())
     }

@@ -178,6 +178,13 @@ impl Itm {
         self.e_max_sq
     }
 
+    /// Sets the threshold of later updates (`WorldModelConfig::threshold_sq`). Must be positive
+    /// and finite.
+    pub fn set_e_max_sq(&mut self, e_max_sq: f32) {
+        debug_assert!(e_max_sq > 0.0 && e_max_sq.is_finite());
+        self.e_max_sq = e_max_sq;
+    }
+
     /// Live nodes.
     pub fn len(&self) -> usize {
         self.live

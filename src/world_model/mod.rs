@@ -15,6 +15,7 @@ pub mod bench;
 pub mod gpu;
 pub mod intrinsic;
 pub mod itm;
+pub mod latent_scale;
 pub mod local_models;
 
 use anyhow::{bail, ensure, Result};
@@ -25,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::sim::env_seed;
 use intrinsic::intrinsic_reward;
 use itm::{Itm, NodeId};
+use latent_scale::LatentScale;
 use local_models::{LocalModels, Query, Transition, OUT};
 
 /// dim(φ): the latent size (§V, Fig. 1: 16-D).
@@ -44,6 +46,18 @@ pub enum DistanceForm {
     Squared,
     /// ||φ − w_n|| > e_max (the original ITM of Jockusch & Ritter).
     Plain,
+}
+
+/// In what units e_max is given (not in the paper: the paper's latent scale is unknown).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum EMaxUnits {
+    /// e_max is a distance in φ's own units (§V: 6.0 as printed).
+    Absolute,
+    /// e_max is in units of v̄ = max(φ's running mean per-unit variance, `latent_variance_floor`)
+    /// ([`latent_scale`]): the squared threshold is e_max·v̄ (`squared`) or e_max²·v̄ (`plain`),
+    /// so the map's resolution follows the latent's spread while the encoder learns.
+    LatentVariance,
 }
 
 /// The norm of each prediction error e_prd in Eq. (6).
@@ -113,6 +127,16 @@ pub struct WorldModelConfig {
     pub e_max: f32,
     /// Whether e_max bounds the squared distance (the paper) or the plain one (open point).
     pub e_max_distance: DistanceForm,
+    /// In what units e_max is given: `absolute` (the paper) or `latent-variance` (ours; see
+    /// [`EMaxUnits`] and [`latent_scale`]). Also the unit of e_per's scale in r_int (Eq. 8).
+    pub e_max_units: EMaxUnits,
+    /// Weight of each stimulus in φ's running variance under `latent-variance`: an exponential
+    /// window of ~1/rate stimuli (ours: 1e-3, ~125 environment steps of 8 environments).
+    pub latent_variance_rate: f32,
+    /// The least v̄ under `latent-variance` (ours: 1.0, so the threshold is never below the
+    /// `absolute` one: a collapsed or untrained encoder, whose φ barely spreads, gets the paper's
+    /// map rather than a node per stimulus).
+    pub latent_variance_floor: f32,
     /// σ: the number of recent prediction errors averaged into <e_prd> (Eq. 6; §V: 40).
     pub sigma: usize,
     /// W: the time window of LP_t = |<e_t> − <e_{t−W}>| (Eq. 7; §V: 20), also the window over
@@ -177,6 +201,9 @@ impl Default for WorldModelConfig {
         Self {
             e_max: 6.0,
             e_max_distance: DistanceForm::Squared,
+            e_max_units: EMaxUnits::Absolute,
+            latent_variance_rate: 1e-3,
+            latent_variance_floor: 1.0,
             sigma: 40,
             lp_window: 20,
             error_norm: ErrorNorm::Squared,
@@ -207,6 +234,18 @@ impl WorldModelConfig {
     /// Checks every value against its allowed range; the error names the field and the range.
     pub fn validate(&self) -> Result<()> {
         range("e_max", self.e_max as f64, 1e-6, 1e6)?;
+        range(
+            "latent_variance_rate",
+            self.latent_variance_rate as f64,
+            1e-9,
+            1.0,
+        )?;
+        range(
+            "latent_variance_floor",
+            self.latent_variance_floor as f64,
+            1e-9,
+            1e6,
+        )?;
         range("sigma", self.sigma as f64, 1.0, 100_000.0)?;
         range("lp_window", self.lp_window as f64, 1.0, 100_000.0)?;
         if self.hidden != local_models::HIDDEN {
@@ -234,12 +273,24 @@ impl WorldModelConfig {
         Ok(())
     }
 
-    /// The node creation threshold as a bound on the *squared* distance: e_max under `squared`,
-    /// e_max² under `plain`. Also the scale of e_per (a squared distance, Eq. 8).
+    /// e_max as a bound on the *squared* distance, in e_max's units: e_max under `squared`,
+    /// e_max² under `plain`.
     pub fn e_max_sq(&self) -> f32 {
         match self.e_max_distance {
             DistanceForm::Squared => self.e_max,
             DistanceForm::Plain => self.e_max * self.e_max,
+        }
+    }
+
+    /// The node creation threshold on the squared distance, given φ's running scale: `e_max_sq`
+    /// under `absolute`, `e_max_sq`·max(v̄, floor) under `latent-variance`. Also the scale of e_per
+    /// (a squared distance, Eq. 8).
+    pub fn threshold_sq(&self, scale: &LatentScale) -> f32 {
+        match self.e_max_units {
+            EMaxUnits::Absolute => self.e_max_sq(),
+            EMaxUnits::LatentVariance => {
+                self.e_max_sq() * scale.mean_variance().max(self.latent_variance_floor)
+            }
         }
     }
 }
@@ -309,6 +360,8 @@ pub struct WorldModel {
     cfg: WorldModelConfig,
     itm: Itm,
     models: LocalModels,
+    /// φ's running scale: the unit of e_max under `latent-variance` (kept under `absolute` too).
+    scale: LatentScale,
     seed: u64,
     /// Models initialised so far: the index of each new model's RNG stream.
     inits: u64,
@@ -320,6 +373,7 @@ pub struct WorldModelData {
     cfg: WorldModelConfig,
     itm: Itm,
     models: LocalModels,
+    scale: LatentScale,
     seed: u64,
     inits: u64,
 }
@@ -331,7 +385,10 @@ impl TryFrom<WorldModelData> for WorldModel {
         d.cfg
             .validate()
             .map_err(|e| format!("world model config: {e}"))?;
-        if d.itm.e_max_sq() != d.cfg.e_max_sq() || !d.models.matches_config(&d.cfg) {
+        if !d.scale.is_valid()
+            || d.itm.e_max_sq() != d.cfg.threshold_sq(&d.scale)
+            || !d.models.matches_config(&d.cfg)
+        {
             return Err("world model: the map or the local models disagree with the config".into());
         }
         let slots = d.itm.slots();
@@ -347,6 +404,7 @@ impl TryFrom<WorldModelData> for WorldModel {
             cfg: d.cfg,
             itm: d.itm,
             models: d.models,
+            scale: d.scale,
             seed: d.seed,
             inits: d.inits,
         })
@@ -361,9 +419,11 @@ impl WorldModel {
     /// An empty world model (no ITM nodes yet: the first two distinct stimuli seed the map).
     pub fn new(cfg: WorldModelConfig, seed: u64) -> Result<Self> {
         cfg.validate()?;
+        let scale = LatentScale::default();
         Ok(Self {
-            itm: Itm::new(cfg.e_max_sq()),
+            itm: Itm::new(cfg.threshold_sq(&scale)),
             models: LocalModels::new(&cfg),
+            scale,
             cfg,
             seed,
             inits: 0,
@@ -388,6 +448,11 @@ impl WorldModel {
         self.models.take_dirty()
     }
 
+    /// The squared-distance threshold the ITM uses now ([`WorldModelConfig::threshold_sq`]).
+    pub fn threshold_sq(&self) -> f32 {
+        self.itm.e_max_sq()
+    }
+
     /// The number of ITM nodes (log it: the latent drifts while the encoder trains).
     pub fn nodes(&self) -> usize {
         self.itm.len()
@@ -404,6 +469,8 @@ impl WorldModel {
 
     /// One environment step of all N environments (Algorithm 2, lines 9-10, 13 and 15):
     ///
+    /// 0. φ's running scale takes every φ_t, and the ITM's threshold is set from it (a no-op
+    ///    under `e_max_units = absolute`);
     /// 1. the ITM adapts to each φ_t in environment order (φ_t, not φ_{t+1}: Algorithm 2 line 9
     ///    updates the map with the state the action was taken in, and n is the node whose model
     ///    learns the transition); a created node gets a fresh model, a removed node loses its
@@ -438,6 +505,13 @@ impl WorldModel {
             );
         }
         let mut rep = StepReport::default();
+
+        // 0. φ's scale and the threshold it sets.
+        for phi in s.phi {
+            self.scale.push(phi, self.cfg.latent_variance_rate);
+        }
+        let e_max_sq = self.cfg.threshold_sq(&self.scale);
+        self.itm.set_e_max_sq(e_max_sq);
 
         // 1. ITM adaptation, in environment order.
         let mut nodes: Vec<NodeId> = Vec::with_capacity(n);
@@ -474,7 +548,6 @@ impl WorldModel {
         self.models.evaluate_into(&queries, &mut outs);
 
         // 3. e_per: the squared distance of φ_{t+1} to its nearest node.
-        let e_max_sq = self.cfg.e_max_sq();
         for next in s.next_phi {
             let (_, d2) = self
                 .itm
@@ -586,6 +659,7 @@ mod tests {
         );
         assert_eq!((c.learning_rate, c.actor_sigma), (1e-3, 0.35));
         assert_eq!(c.e_max_distance, DistanceForm::Squared);
+        assert_eq!(c.e_max_units, EMaxUnits::Absolute);
         assert!(!c.new_node_reliable);
         c.validate().unwrap();
     }
@@ -781,14 +855,26 @@ mod tests {
     /// a random walk, under both reward targets and both model inits.
     #[test]
     fn a_loaded_world_model_continues_bit_identically() {
-        for (target, init) in [
-            (RewardTarget::Ext, ModelInit::Fresh),
-            (RewardTarget::Total, ModelInit::CopyNeighbour),
+        for (target, init, units) in [
+            (RewardTarget::Ext, ModelInit::Fresh, EMaxUnits::Absolute),
+            (
+                RewardTarget::Total,
+                ModelInit::CopyNeighbour,
+                EMaxUnits::Absolute,
+            ),
+            (
+                RewardTarget::Ext,
+                ModelInit::Fresh,
+                EMaxUnits::LatentVariance,
+            ),
         ] {
             let cfg = WorldModelConfig {
                 e_max: 2.0,
                 reward_target: target,
                 new_model_init: init,
+                e_max_units: units,
+                latent_variance_floor: 0.1,
+                latent_variance_rate: 0.05,
                 ..Default::default()
             };
             let mut wm = WorldModel::new(cfg, 3).unwrap();
@@ -808,6 +894,61 @@ mod tests {
         }
     }
 
+    /// Under `latent-variance` the map is the same whatever φ's scale: the random walk and the
+    /// same walk × 8 (a power of two: every distance, variance and threshold scales exactly)
+    /// give the same node sequence, while under `absolute` the wider walk makes more nodes.
+    #[test]
+    fn latent_variance_units_make_the_map_independent_of_the_latent_scale() {
+        let run = |units, scale: f32| {
+            let cfg = WorldModelConfig {
+                e_max: 0.5,
+                e_max_units: units,
+                latent_variance_floor: 1e-6,
+                latent_variance_rate: 0.01,
+                train_steps: 0,
+                ..Default::default()
+            };
+            let mut wm = WorldModel::new(cfg, 1).unwrap();
+            let mut rng = Pcg64::seed_from_u64(9);
+            let mut pos = vec![p(1.0, 1.0), p(5.0, 5.0), p(7.0, 1.0), p(3.0, 6.0)];
+            let mut trace = Vec::new();
+            let mut thresholds = Vec::new();
+            for _ in 0..200 {
+                let (phi, action, r_ext) = walk_inputs(&mut rng, &mut pos);
+                let scaled = |v: &[Latent]| -> Vec<Latent> {
+                    v.iter().map(|x| x.map(|c| c * scale)).collect()
+                };
+                let (phi, next) = (scaled(&phi), scaled(&pos));
+                let r = wm
+                    .observe(&StepInputs {
+                        phi: &phi,
+                        action: &action,
+                        r_ext: &r_ext,
+                        next_phi: &next,
+                        terminal: &[false; 4],
+                    })
+                    .unwrap();
+                trace.push((r.nodes, r.created, r.removed));
+                thresholds.push(wm.threshold_sq());
+            }
+            (trace, wm.nodes(), thresholds)
+        };
+        let (rel1, n1, t1) = run(EMaxUnits::LatentVariance, 1.0);
+        let (rel8, n8, t8) = run(EMaxUnits::LatentVariance, 8.0);
+        assert_eq!(rel1, rel8);
+        assert_eq!(n1, n8);
+        for (a, b) in t1.iter().zip(&t8) {
+            assert_eq!(a * 64.0, *b, "the threshold scales with φ's variance");
+        }
+        assert!(
+            t1[199] > t1[0],
+            "the threshold follows φ's spread as the walk spreads"
+        );
+        let (_, abs1, _) = run(EMaxUnits::Absolute, 1.0);
+        let (_, abs8, _) = run(EMaxUnits::Absolute, 8.0);
+        assert!(abs8 > abs1 + 10, "absolute: {abs1} nodes, × 8: {abs8}");
+    }
+
     /// A file whose parts are each valid but disagree (one model's map, another's models) is
     /// rejected when it is decoded.
     #[test]
@@ -821,21 +962,43 @@ mod tests {
         let b = WorldModel::new(cfg.clone(), 1).unwrap();
         step(&mut a, &[p(0.0, 0.0)]);
         step(&mut a, &[p(4.0, 0.0)]);
-        let bytes =
-            checkpoint::to_bytes("world-model", &(&cfg, a.itm(), b.models(), 1u64, 0u64)).unwrap();
+        let bytes = checkpoint::to_bytes(
+            "world-model",
+            &(&cfg, a.itm(), b.models(), &a.scale, 1u64, 0u64),
+        )
+        .unwrap();
         let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("disagree"), "{e}");
         let other = WorldModelConfig {
             e_max: 3.0,
             ..cfg.clone()
         };
-        let bytes = checkpoint::to_bytes("world-model", &(&other, a.itm(), a.models(), 1u64, 0u64))
-            .unwrap();
+        let bytes = checkpoint::to_bytes(
+            "world-model",
+            &(&other, a.itm(), a.models(), &a.scale, 1u64, 0u64),
+        )
+        .unwrap();
+        let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
+        assert!(e.contains("disagree with the config"), "{e}");
+        // Under `latent-variance`, a map whose threshold is not the one φ's saved scale sets.
+        let relative = WorldModelConfig {
+            e_max_units: EMaxUnits::LatentVariance,
+            latent_variance_floor: 1e-3,
+            ..cfg.clone()
+        };
+        let bytes = checkpoint::to_bytes(
+            "world-model",
+            &(&relative, a.itm(), a.models(), &a.scale, 1u64, 0u64),
+        )
+        .unwrap();
         let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
         assert!(e.contains("disagree with the config"), "{e}");
         // The same tuple with matching parts is a valid world model.
-        let bytes =
-            checkpoint::to_bytes("world-model", &(&cfg, a.itm(), a.models(), 1u64, 2u64)).unwrap();
+        let bytes = checkpoint::to_bytes(
+            "world-model",
+            &(&cfg, a.itm(), a.models(), &a.scale, 1u64, 2u64),
+        )
+        .unwrap();
         let same = WorldModel::from_bytes(&bytes).unwrap().to_bytes().unwrap();
         assert!(same == a.to_bytes().unwrap());
     }
