@@ -28,10 +28,10 @@ impl LatentScale {
     pub fn push(&mut self, phi: &Latent, rate: f32) {
         self.count += 1;
         let a = rate.max(1.0 / self.count as f32);
-        for k in 0..LATENT_DIM {
-            let d = phi[k] - self.mean[k];
-            self.mean[k] += a * d;
-            self.var[k] = (1.0 - a) * (self.var[k] + a * d * d);
+        for ((x, m), v) in phi.iter().zip(&mut self.mean).zip(&mut self.var) {
+            let d = x - *m;
+            *m += a * d;
+            *v = (1.0 - a) * (*v + a * d * d);
         }
     }
 
