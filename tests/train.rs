@@ -84,10 +84,10 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     assert!(ae_updates > 0 && latent_updates > 0, "{last:?}");
     // Each row holds the means since the previous row: the four losses (empty where that
     // window had no update of the kind), then φ's live share in [0, 1], its spread and its
-    // relative spread.
+    // relative spread, and the ITM's threshold at the row's step.
     let mut with_losses = 0;
     for r in &losses {
-        assert_eq!(r.len(), 11, "{r:?}");
+        assert_eq!(r.len(), 12, "{r:?}");
         for v in r[2..6].iter().filter(|v| !v.is_empty()) {
             let x: f32 = v.parse().unwrap();
             assert!(x.is_finite() && x >= 0.0, "loss {x}");
@@ -96,8 +96,13 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
         let live: f32 = r[8].parse().unwrap();
         let spread: f32 = r[9].parse().unwrap();
         let cv: f32 = r[10].parse().unwrap();
+        let threshold: f32 = r[11].parse().unwrap();
         assert!(
-            (0.0..=1.0).contains(&live) && spread >= 0.0 && cv >= 0.0,
+            (0.0..=1.0).contains(&live)
+                && spread >= 0.0
+                && cv >= 0.0
+                && threshold > 0.0
+                && threshold.is_finite(),
             "{r:?}"
         );
     }
