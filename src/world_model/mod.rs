@@ -511,6 +511,13 @@ impl WorldModel {
             self.scale.push(phi, self.cfg.latent_variance_rate);
         }
         let e_max_sq = self.cfg.threshold_sq(&self.scale);
+        ensure!(
+            e_max_sq > 0.0 && e_max_sq.is_finite(),
+            "the ITM threshold {e_max_sq} is not positive and finite (e_max {}, φ's mean \
+             running variance {})",
+            self.cfg.e_max,
+            self.scale.mean_variance()
+        );
         self.itm.set_e_max_sq(e_max_sq);
 
         // 1. ITM adaptation, in environment order.
@@ -947,6 +954,29 @@ mod tests {
         let (_, abs1, _) = run(EMaxUnits::Absolute, 1.0);
         let (_, abs8, _) = run(EMaxUnits::Absolute, 8.0);
         assert!(abs8 > abs1 + 10, "absolute: {abs1} nodes, × 8: {abs8}");
+    }
+
+    /// φ so large that its variance overflows gives an error naming the threshold, not a map
+    /// that silently stops growing.
+    #[test]
+    fn an_overflowing_latent_variance_is_an_error() {
+        let cfg = WorldModelConfig {
+            e_max_units: EMaxUnits::LatentVariance,
+            ..Default::default()
+        };
+        let mut wm = WorldModel::new(cfg, 1).unwrap();
+        let huge = [p(0.0, 0.0), p(3e30, 0.0)];
+        let e = wm
+            .observe(&StepInputs {
+                phi: &huge,
+                action: &[[0.0; 2]; 2],
+                r_ext: &[0.0; 2],
+                next_phi: &huge,
+                terminal: &[false; 2],
+            })
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("ITM threshold"), "{e}");
     }
 
     /// A file whose parts are each valid but disagree (one model's map, another's models) is
