@@ -139,6 +139,9 @@ enum Cmd {
         /// Seeds per variant (default: the preset's).
         #[arg(long)]
         seeds: Option<usize>,
+        /// Seeds of Fig. 5's runs at D_max other than Table I's (default: all seeds).
+        #[arg(long)]
+        fig5_seeds: Option<usize>,
         /// Runs at once (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -301,6 +304,7 @@ fn main() -> Result<()> {
         Cmd::Reproduce {
             preset,
             seeds,
+            fig5_seeds,
             jobs,
             scene,
             device,
@@ -309,7 +313,7 @@ fn main() -> Result<()> {
         } => {
             let dev = device.resolve()?;
             let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
-            let preset = lagrasp::reproduce::Preset::get(preset);
+            let preset = lagrasp::reproduce::Preset::get(preset).with_seeds(seeds, fig5_seeds)?;
             let scene = match scene {
                 Some(p) => SceneSpec::load(&p)?,
                 None => SceneSpec::embedded(&preset.scene)?,
@@ -317,13 +321,12 @@ fn main() -> Result<()> {
             eprintln!(
                 "reproduce: preset {:?}, {} runs of {} episodes, {jobs} at once, device {}, out {}",
                 preset.name,
-                preset.runs().len() / preset.seeds * seeds.unwrap_or(preset.seeds),
+                preset.runs().len(),
                 preset.episodes,
                 dev.describe(),
                 out.display()
             );
             let opts = lagrasp::reproduce::ReproduceOptions {
-                seeds,
                 jobs,
                 verbose: true,
             };

@@ -51,6 +51,11 @@ pub struct Preset {
     pub d_max: usize,
     /// D_max values of Fig. 5 (LA only; `d_max` is shared with the Table I runs).
     pub fig5_d_max: Vec<usize>,
+    /// Seeds of Fig. 5's runs at the other D_max values: 1..=K (`None`: all `seeds`). Fig. 5's
+    /// curve at `d_max` is Table I's LA runs, of every seed. Like `seeds`, a later call may
+    /// change it (`--fig5-seeds`) on the same folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fig5_seeds: Option<usize>,
     /// Moving-average window of Fig. 4 and 5, in episodes (paper: 250 over 10K episodes).
     pub smoothing: usize,
     /// Episodes at the end over which convergence is measured (Table I: 100).
@@ -90,6 +95,7 @@ impl Preset {
             seeds: 5,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
+            fig5_seeds: None,
             smoothing: 250,
             convergence_window: 100,
             scene: REPRODUCTION_SCENE.into(),
@@ -150,6 +156,7 @@ impl Preset {
             seeds: 3,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
+            fig5_seeds: None,
             smoothing: 20,
             convergence_window: 100,
             scene: REPRODUCTION_SCENE.into(),
@@ -179,6 +186,7 @@ impl Preset {
             seeds: 2,
             d_max: 7,
             fig5_d_max: vec![1, 7],
+            fig5_seeds: None,
             smoothing: 2,
             convergence_window: 2,
             scene: REPRODUCTION_SCENE.into(),
@@ -203,7 +211,8 @@ impl Preset {
                 seed,
             })
         });
-        let fig5 = seeds.flat_map(|seed| {
+        let fig5_seeds = 1..=self.fig5_seeds.unwrap_or(self.seeds).min(self.seeds) as u64;
+        let fig5 = fig5_seeds.flat_map(|seed| {
             self.fig5_d_max
                 .iter()
                 .filter(|&&d| d != self.d_max)
@@ -214,6 +223,34 @@ impl Preset {
                 })
         });
         table1.chain(fig5).collect()
+    }
+
+    /// The preset with `--seeds` and `--fig5-seeds` applied (each at least 1; Fig. 5's at most the
+    /// seed count).
+    pub fn with_seeds(mut self, seeds: Option<usize>, fig5_seeds: Option<usize>) -> Result<Self> {
+        if let Some(k) = seeds {
+            anyhow::ensure!(k >= 1, "--seeds must be at least 1");
+            self.seeds = k;
+        }
+        if let Some(k) = fig5_seeds {
+            anyhow::ensure!(
+                (1..=self.seeds).contains(&k),
+                "--fig5-seeds {k} must be between 1 and the seed count {}",
+                self.seeds
+            );
+            self.fig5_seeds = Some(k);
+        }
+        Ok(self)
+    }
+
+    /// Whether `other` is this protocol, its seed counts aside: more seeds extend a
+    /// reproduction, fewer leave the finished runs of the others in place.
+    pub fn same_protocol(&self, other: &Preset) -> bool {
+        Preset {
+            seeds: other.seeds,
+            fig5_seeds: other.fig5_seeds,
+            ..self.clone()
+        } == *other
     }
 
     /// The config of one run.
@@ -245,8 +282,6 @@ impl RunSpec {
 /// How `reproduce` runs.
 #[derive(Clone, Debug)]
 pub struct ReproduceOptions {
-    /// Override the preset's seed count.
-    pub seeds: Option<usize>,
     /// Runs at once.
     pub jobs: usize,
     /// Print a line as each run starts and ends.
@@ -267,18 +302,15 @@ pub struct ReproduceSummary {
 
 /// Runs (or finishes) every run of `preset` under `out`, `opts.jobs` at a time, then writes the
 /// report. The preset and the scene are saved as `out/preset.toml` and `out/scene.toml`; a later
-/// call on the same `out` must name the same preset (more seeds excepted) and scene.
+/// call on the same `out` must name the same preset (its seed counts excepted: see
+/// [`Preset::with_seeds`]) and scene.
 pub fn reproduce(
-    mut preset: Preset,
+    preset: Preset,
     scene: &SceneSpec,
     device: &ComputeDevice,
     out: &Path,
     opts: &ReproduceOptions,
 ) -> Result<ReproduceSummary> {
-    if let Some(k) = opts.seeds {
-        anyhow::ensure!(k >= 1, "--seeds must be at least 1");
-        preset.seeds = k;
-    }
     std::fs::create_dir_all(out.join("runs"))
         .with_context(|| format!("cannot create {}", out.display()))?;
     let saved = out.join("preset.toml");
@@ -287,13 +319,8 @@ pub fn reproduce(
             .with_context(|| format!("cannot read {}", saved.display()))?;
         let old: Preset =
             toml::from_str(&text).with_context(|| format!("invalid {}", saved.display()))?;
-        // Everything but the seed count must match (more seeds extend a reproduction).
-        let same = Preset {
-            seeds: preset.seeds,
-            ..old.clone()
-        } == preset;
         anyhow::ensure!(
-            same,
+            old.same_protocol(&preset),
             "{} holds runs of another protocol (the {:?} preset, {} episodes, as saved in \
              preset.toml); this call asks for {:?} ({} episodes) or changed its settings: use \
              another --out",
@@ -438,6 +465,34 @@ mod tests {
                 p.config(&r).validate().unwrap();
             }
         }
+    }
+
+    /// `--fig5-seeds K` keeps Table I's seeds and runs Fig. 5's other D_max values for seeds
+    /// 1..=K only; a preset saved without the field reads as "all seeds".
+    #[test]
+    fn fig5_seeds_limits_only_fig5s_extra_runs() {
+        let names = |p: &Preset| p.runs().iter().map(|r| r.name()).collect::<Vec<_>>();
+        let all = Preset::cpu();
+        assert_eq!(all.runs().len(), 9 + 9);
+        let one = Preset::cpu().with_seeds(None, Some(1)).unwrap();
+        assert_eq!(names(&one)[..9], names(&all)[..9]);
+        assert_eq!(names(&one)[9..], ["la-d1-s1", "la-d2-s1", "la-d10-s1"]);
+        let more = Preset::cpu().with_seeds(Some(5), Some(2)).unwrap();
+        assert_eq!(more.runs().len(), 15 + 6);
+        assert!(Preset::cpu().with_seeds(None, Some(4)).is_err());
+        assert!(Preset::cpu().with_seeds(None, Some(0)).is_err());
+        assert!(Preset::cpu().with_seeds(Some(0), None).is_err());
+        // Saved and read back: the field is absent when `None`, and an absent field is `None`.
+        let text = toml::to_string(&all).unwrap();
+        assert!(!text.contains("fig5_seeds"), "{text}");
+        assert_eq!(toml::from_str::<Preset>(&text).unwrap(), all);
+        let text = toml::to_string(&one).unwrap();
+        assert_eq!(toml::from_str::<Preset>(&text).unwrap(), one);
+        // A folder started with all seeds continues with fewer, and the other way round.
+        assert!(all.same_protocol(&one) && one.same_protocol(&more));
+        let mut other = Preset::cpu();
+        other.episodes = 700;
+        assert!(!all.same_protocol(&other));
     }
 
     /// The paper preset keeps e_max as printed (§V: 6 in φ's units); `cpu` measures it in units of
