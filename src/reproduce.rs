@@ -103,11 +103,11 @@ impl Preset {
         }
     }
 
-    /// Sized for this 2-core machine with `--jobs 2`: 3 seeds, 800 episodes per run (18 runs,
-    /// 8% of the paper's 10K; session 5 ran all 18 in about 2 h 50 min, but a run that parks
-    /// the hand plays 50-step episodes and takes 2-4 times as long: on the calibrated scene in
-    /// session 7, 750-1,220 s for runs that grasp and 2,300-3,900 s for runs that park, and
-    /// Table I's 9 runs about 2 h 20 min), the paper's
+    /// Sized for this 2-core machine with `--jobs 2`: 3 seeds, 800 episodes per run (8% of the
+    /// paper's 10K), Fig. 5's D_max 1, 2 and 10 for seeds 1 and 2 only (15 runs; since session
+    /// 8: a run takes 900-2,200 s here, as it grasps or parks the hand, and Table I's 9 runs of
+    /// `runs/reproduce-v6` took about 2 h, so Fig. 5's 9 other runs of all three seeds would
+    /// take the whole to ≈ 3 h 20 min, over the 3 hours the preset is sized for), the paper's
     /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
     /// real transition, 10 local-model steps), and five deviations from the paper's settings:
     /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
@@ -156,7 +156,7 @@ impl Preset {
             seeds: 3,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
-            fig5_seeds: None,
+            fig5_seeds: Some(2),
             smoothing: 20,
             convergence_window: 100,
             scene: REPRODUCTION_SCENE.into(),
@@ -472,8 +472,12 @@ mod tests {
     #[test]
     fn fig5_seeds_limits_only_fig5s_extra_runs() {
         let names = |p: &Preset| p.runs().iter().map(|r| r.name()).collect::<Vec<_>>();
-        let all = Preset::cpu();
+        let all = Preset {
+            fig5_seeds: None,
+            ..Preset::cpu()
+        };
         assert_eq!(all.runs().len(), 9 + 9);
+        assert_eq!(Preset::cpu().runs().len(), 9 + 6);
         let one = Preset::cpu().with_seeds(None, Some(1)).unwrap();
         assert_eq!(names(&one)[..9], names(&all)[..9]);
         assert_eq!(names(&one)[9..], ["la-d1-s1", "la-d2-s1", "la-d10-s1"]);
