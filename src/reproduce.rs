@@ -134,10 +134,12 @@ impl Preset {
     ///   since session 8) instead of 6 in φ's own units. Our φ spreads 2-6 per unit once the
     ///   encoder carries state, so two frames lie ≈ 300-1,000 apart (squared), and with the
     ///   absolute 6 the ITM of `runs/reproduce-v5`'s la-d7-s2 had 1,722 nodes after 300
-    ///   episodes, ≈ 3 transitions per node, and no node reached σ = 40 predictions: LA
-    ///   imagined 0.00 per real step. A 300-episode probe of the same seed with the relative
-    ///   e_max had 84 nodes, three quarters of the transitions fell in nodes past σ, and it
-    ///   imagined 0.26 per real step (docs/RESULTS.md, session 8).
+    ///   episodes (≈ 2.5 transitions per node) and 3,136 after 800; a node imagines only after
+    ///   σ = 40 predictions, and LA imagined 0.00 per real step. A 300-episode probe of the same
+    ///   seed with the relative e_max had 84 nodes, three quarters of the transitions fell in
+    ///   nodes past σ, and it imagined 0.26 per real step; in `runs/reproduce-v6`, LA's runs
+    ///   ended with 91-174 nodes and imagined 0.40-2.27 per real step in their last 100
+    ///   episodes (docs/RESULTS.md, session 8).
     ///
     /// Smoothing scales with the episodes (250 × 800 / 10K = 20).
     pub fn cpu() -> Self {
