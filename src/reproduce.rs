@@ -197,9 +197,8 @@ impl Preset {
     }
 
     /// Every run of the protocol: Table I's three variants at `d_max` for every seed, seed by
-    /// seed, then Fig. 5's other D_max values for LA, for seeds 1..=`fig5_seeds`. A reproduction stopped
-    /// part way has whole
-    /// seeds of Table I first.
+    /// seed, then Fig. 5's other D_max values for LA, for seeds 1..=`fig5_seeds`. A
+    /// reproduction stopped part way has whole seeds of Table I first.
     pub fn runs(&self) -> Vec<RunSpec> {
         let seeds = 1..=self.seeds as u64;
         let table1 = seeds.clone().flat_map(|seed| {
