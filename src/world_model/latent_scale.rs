@@ -40,11 +40,6 @@ impl LatentScale {
         self.var.iter().sum::<f32>() / LATENT_DIM as f32
     }
 
-    /// Stimuli folded in so far.
-    pub fn count(&self) -> u64 {
-        self.count
-    }
-
     /// Whether every statistic is finite and every variance ≥ 0 (a loaded file's check).
     pub fn is_valid(&self) -> bool {
         self.mean.iter().all(|x| x.is_finite())
@@ -72,7 +67,7 @@ mod tests {
         assert!((s.mean[0] - 4.0).abs() < 1e-6);
         assert!((s.var[0] - 5.0).abs() < 1e-5, "{}", s.var[0]);
         assert!((s.mean_variance() - 5.0 / 16.0).abs() < 1e-6);
-        assert_eq!(s.count(), 4);
+        assert_eq!(s.count, 4);
     }
 
     #[test]

@@ -992,23 +992,23 @@ mod tests {
         let b = WorldModel::new(cfg.clone(), 1).unwrap();
         step(&mut a, &[p(0.0, 0.0)]);
         step(&mut a, &[p(4.0, 0.0)]);
-        let bytes = checkpoint::to_bytes(
-            "world-model",
-            &(&cfg, a.itm(), b.models(), &a.scale, 1u64, 0u64),
-        )
-        .unwrap();
-        let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
+        // A world model file of these parts (inits = `inits`), decoded.
+        let decode = |cfg: &WorldModelConfig, models: &LocalModels, inits: u64| {
+            let bytes = checkpoint::to_bytes(
+                "world-model",
+                &(cfg, a.itm(), models, &a.scale, 1u64, inits),
+            )
+            .unwrap();
+            WorldModel::from_bytes(&bytes)
+        };
+        let rejection = |cfg, models| format!("{:#}", decode(cfg, models, 0).err().unwrap());
+        let e = rejection(&cfg, b.models());
         assert!(e.contains("disagree"), "{e}");
         let other = WorldModelConfig {
             e_max: 3.0,
             ..cfg.clone()
         };
-        let bytes = checkpoint::to_bytes(
-            "world-model",
-            &(&other, a.itm(), a.models(), &a.scale, 1u64, 0u64),
-        )
-        .unwrap();
-        let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
+        let e = rejection(&other, a.models());
         assert!(e.contains("disagree with the config"), "{e}");
         // Under `latent-variance`, a map whose threshold is not the one φ's saved scale sets.
         let relative = WorldModelConfig {
@@ -1016,20 +1016,10 @@ mod tests {
             latent_variance_floor: 1e-3,
             ..cfg.clone()
         };
-        let bytes = checkpoint::to_bytes(
-            "world-model",
-            &(&relative, a.itm(), a.models(), &a.scale, 1u64, 0u64),
-        )
-        .unwrap();
-        let e = format!("{:#}", WorldModel::from_bytes(&bytes).err().unwrap());
+        let e = rejection(&relative, a.models());
         assert!(e.contains("disagree with the config"), "{e}");
         // The same tuple with matching parts is a valid world model.
-        let bytes = checkpoint::to_bytes(
-            "world-model",
-            &(&cfg, a.itm(), a.models(), &a.scale, 1u64, 2u64),
-        )
-        .unwrap();
-        let same = WorldModel::from_bytes(&bytes).unwrap().to_bytes().unwrap();
+        let same = decode(&cfg, a.models(), 2).unwrap().to_bytes().unwrap();
         assert!(same == a.to_bytes().unwrap());
     }
 
