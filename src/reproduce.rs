@@ -104,12 +104,13 @@ impl Preset {
     }
 
     /// Sized for this 2-core machine with `--jobs 2`: 3 seeds, 800 episodes per run (8% of the
-    /// paper's 10K), Fig. 5's D_max 1, 2 and 10 for seeds 1 and 2 only (15 runs; since session
-    /// 8: a run takes 900-2,200 s here, as it grasps or parks the hand, and Table I's 9 runs of
-    /// `runs/reproduce-v6` took about 2 h, so Fig. 5's 9 other runs of all three seeds would
-    /// take the whole to ≈ 3 h 20 min, over the 3 hours the preset is sized for), the paper's
-    /// update ratios (one encoder/decoder/critic update and 15 latent actor/critic updates per
-    /// real transition, 10 local-model steps), and five deviations from the paper's settings:
+    /// paper's 10K), Fig. 5's D_max 1, 2 and 10 for seed 1 only (12 runs, since session 9; a
+    /// run takes 760-2,250 s here, as it grasps or holds back, and the 12 runs of
+    /// `runs/reproduce-v6` took 2 h 31 min with `--jobs 2`, where all three seeds' 18 runs would
+    /// take ≈ 3.6 h at the same mean; Fig. 5's curve at D_max 7 is Table I's three LA runs),
+    /// the paper's update ratios (one encoder/decoder/critic update and 15 latent actor/critic
+    /// updates per real transition, 10 local-model steps), and five deviations from the paper's
+    /// settings:
     /// - the first 3,000 environment steps act with uniform random actions (`random_steps`).
     ///   The encoder carries no state before ~2-3K autoencoder updates, and an actor trained
     ///   on a blind critic first commits to parking the hand (Deep ICAC) or to a blind reflex
@@ -158,7 +159,7 @@ impl Preset {
             seeds: 3,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
-            fig5_seeds: Some(2),
+            fig5_seeds: Some(1),
             smoothing: 20,
             convergence_window: 100,
             scene: REPRODUCTION_SCENE.into(),
@@ -479,8 +480,9 @@ mod tests {
             ..Preset::cpu()
         };
         assert_eq!(all.runs().len(), 9 + 9);
-        assert_eq!(Preset::cpu().runs().len(), 9 + 6);
+        assert_eq!(Preset::cpu().runs().len(), 9 + 3);
         let one = Preset::cpu().with_seeds(None, Some(1)).unwrap();
+        assert_eq!(one, Preset::cpu());
         assert_eq!(names(&one)[..9], names(&all)[..9]);
         assert_eq!(names(&one)[9..], ["la-d1-s1", "la-d2-s1", "la-d10-s1"]);
         let more = Preset::cpu().with_seeds(Some(5), Some(2)).unwrap();
