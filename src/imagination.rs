@@ -116,6 +116,11 @@ impl Imagination {
         self.kind
     }
 
+    /// D_max: the most imagined steps of one rollout.
+    pub fn d_max(&self) -> usize {
+        self.d_max
+    }
+
     /// The number of environments (one RNG each).
     pub fn envs(&self) -> usize {
         self.rngs.len()

@@ -73,6 +73,9 @@ pub struct Episode {
     pub int_return: f64,
     pub imagined: f64,
     pub itm_nodes: f64,
+    /// `rollouts` and `capped_rollouts` (`None` in runs older than session 9, whose
+    /// `metrics.csv` lacks them).
+    pub rollouts: Option<(f64, f64)>,
 }
 
 /// Reads the finished runs under each of `dirs` (the folders themselves, their `runs/`
@@ -152,7 +155,7 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
 fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let columns = [
+    let mut columns = vec![
         "episode",
         "ext_return",
         "success",
@@ -162,6 +165,11 @@ fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
         "imagined",
         "itm_nodes",
     ];
+    let header = text.lines().next().unwrap_or("");
+    let with_rollouts = header.split(',').any(|h| h == "rollouts");
+    if with_rollouts {
+        columns.extend(["rollouts", "capped_rollouts"]);
+    }
     let mut rows: Vec<(u64, f64, Episode)> = read_csv_columns(path, &text, &columns)?
         .into_iter()
         .map(|v| {
@@ -172,6 +180,7 @@ fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
                 int_return: v[5],
                 imagined: v[6],
                 itm_nodes: v[7],
+                rollouts: with_rollouts.then(|| (v[8], v[9])),
             };
             (v[0] as u64, v[1], e)
         })
@@ -375,16 +384,17 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
 
 /// One row per run, sorted by (variant, D_max, seed): its learning speed and convergence (the
 /// figures Table I averages), and over the last `window` episodes the success and topple rates,
-/// the mean episode length, r_int per real step, imagined transitions per real step, the ITM's
-/// nodes at the end, the learner's [`LearnerEnd`] (live φ units of 16), and the mean action's success and return in
-/// its last greedy evaluation (— when not logged).
+/// the mean episode length, r_int per real step, imagined transitions per real step, the mean
+/// depth of the imagined rollouts and the share of them that reached D_max, the ITM's nodes at
+/// the end, the learner's [`LearnerEnd`] (live φ units of 16), and the mean action's success
+/// and return in its last greedy evaluation (— when not logged).
 pub fn runs_table(runs: &[Run], window: usize) -> String {
     let mut t = format!(
         "| run | learning speed | convergence | last {window}: success | topple | steps per \
-         episode | r_int per step | imagined per step | ITM nodes at the end | live φ units \
-         at the end | φ spread (latent_cv) at the end | latent critic loss at the end | mean \
-         action at the end: success (return) |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+         episode | r_int per step | imagined per step | rollout depth: mean, reaching D_max | \
+         ITM nodes at the end | live φ units at the end | φ spread (latent_cv) at the end | \
+         latent critic loss at the end | mean action at the end: success (return) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
         for r in group {
@@ -407,11 +417,12 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                     format!("{:.3}", e.latent_critic_loss),
                 )
             });
+            let depth = rollout_depth(last);
             let greedy = r.greedy.last().map_or("—".into(), |g| {
                 format!("{:.0}% ({:+.2})", 100.0 * g.success_rate, g.mean_return)
             });
             t.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {} | {live} | {cv} | {lc} | {greedy} |\n",
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {depth} | {} | {live} | {cv} | {lc} | {greedy} |\n",
                 r.dir.file_name().map_or_else(
                     || r.dir.display().to_string(),
                     |f| f.to_string_lossy().into_owned()
@@ -428,6 +439,26 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
         }
     }
     t
+}
+
+/// The mean depth of `episodes`' imagined rollouts and the share of them that reached D_max,
+/// as a runs.md cell: "—" when `metrics.csv` has no rollout counts, "no rollouts" when none.
+fn rollout_depth(episodes: &[Episode]) -> String {
+    let counts: Option<Vec<(f64, f64)>> = episodes.iter().map(|e| e.rollouts).collect();
+    let Some(counts) = counts else {
+        return "—".into();
+    };
+    let rollouts: f64 = counts.iter().map(|c| c.0).sum();
+    if rollouts == 0.0 {
+        return "no rollouts".into();
+    }
+    let capped: f64 = counts.iter().map(|c| c.1).sum();
+    let imagined: f64 = episodes.iter().map(|e| e.imagined).sum();
+    format!(
+        "{:.2}, {:.0}%",
+        imagined / rollouts,
+        100.0 * capped / rollouts
+    )
 }
 
 /// One curve of a figure: at each x (an episode), the mean and std over seeds.
@@ -622,6 +653,7 @@ mod tests {
             int_return: steps * 0.5,
             imagined: steps * 2.0,
             itm_nodes: 3.0,
+            rollouts: Some((steps / 2.0, 1.0)),
         };
         let run = Run {
             dir: PathBuf::from("runs/la-d7-s1"),
@@ -651,19 +683,42 @@ mod tests {
                 },
             ],
         };
+        // An older run: no learner health, greedy evaluations or rollout counts logged.
         let unlogged = Run {
             dir: PathBuf::from("runs/la-d7-s2"),
             end: None,
             greedy: Vec::new(),
+            episodes: run
+                .episodes
+                .iter()
+                .map(|e| Episode {
+                    rollouts: None,
+                    ..*e
+                })
+                .collect(),
             ..run.clone()
         };
-        let t = runs_table(&[run, unlogged], 2);
+        let idle = Run {
+            dir: PathBuf::from("runs/la-d7-s3"),
+            episodes: run
+                .episodes
+                .iter()
+                .map(|e| Episode {
+                    rollouts: Some((0.0, 0.0)),
+                    ..*e
+                })
+                .collect(),
+            ..run.clone()
+        };
+        let t = runs_table(&[run, unlogged, idle], 2);
         let rows: Vec<&str> = t.lines().skip(2).collect();
+        // The last two episodes: 8 + 12 imagined in 2 + 3 rollouts, one of each at D_max.
         assert_eq!(
             rows,
             [
-                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) |",
-                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 3 | — | — | — | — |",
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) |",
+                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | — | 3 | — | — | — | — |",
+                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) |",
             ]
         );
     }

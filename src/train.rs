@@ -56,6 +56,13 @@ pub struct EpisodeRow {
     pub imagined: usize,
     pub itm_nodes: usize,
     pub wall_s: f64,
+    /// Imagined rollouts of at least one step that started from this episode's real steps
+    /// (Algorithm 1, one per real step whose gate opened): `imagined / rollouts` is their mean
+    /// depth.
+    pub rollouts: usize,
+    /// Of those, the rollouts that reached D_max (the rest ended at the gate, at a predicted
+    /// terminal reward or at a non-finite prediction): how often the depth limit binds.
+    pub capped_rollouts: usize,
 }
 
 /// The running mean b of r_int over the last K real transitions
@@ -88,6 +95,8 @@ impl IntrinsicBaseline {
 struct Running {
     int_return: f32,
     imagined: usize,
+    rollouts: usize,
+    capped_rollouts: usize,
 }
 
 /// What `losses.csv` reports: sums over the steps since its last row (each row gives their
@@ -547,7 +556,7 @@ impl Trainer {
             let starts: Vec<(u32, Latent)> = (0..n).map(|e| (report.nodes[e], phi[e])).collect();
             let mut actor_err = None;
             let learner = &self.learner;
-            self.imagination.rollouts(
+            let depths = self.imagination.rollouts(
                 &self.world_model,
                 &starts,
                 |latents: &[Latent]| match learner.act_mean(latents) {
@@ -561,6 +570,11 @@ impl Trainer {
             );
             if let Some(e) = actor_err {
                 return Err(e.context("the actor failed during imagination"));
+            }
+            let d_max = self.imagination.d_max();
+            for (run, &d) in self.running.iter_mut().zip(&depths) {
+                run.rollouts += (d > 0) as usize;
+                run.capped_rollouts += (d > 0 && d as usize == d_max) as usize;
             }
         }
         for t in &imagined {
@@ -604,6 +618,8 @@ impl Trainer {
                     imagined: run.imagined,
                     itm_nodes: self.world_model.nodes(),
                     wall_s: self.wall_s(),
+                    rollouts: run.rollouts,
+                    capped_rollouts: run.capped_rollouts,
                 });
                 self.episodes += 1;
             }
@@ -692,10 +708,15 @@ impl Trainer {
     }
 }
 
+/// The header of `metrics.csv`: one row per finished episode ([`EpisodeRow`]). `rollouts` and
+/// `capped_rollouts` were added in session 9, after the other columns; readers take columns by
+/// name, and older runs lack those two.
+pub const METRICS_HEADER: &str = "episode,env,ext_return,int_return,success,toppled,steps,imagined,itm_nodes,wall_s,rollouts,capped_rollouts";
+
 /// One `metrics.csv` row.
 fn metrics_line(r: &EpisodeRow) -> String {
     format!(
-        "{},{},{},{},{},{},{},{},{},{:.3}",
+        "{},{},{},{},{},{},{},{},{},{:.3},{},{}",
         r.episode,
         r.env,
         r.ext_return,
@@ -705,7 +726,9 @@ fn metrics_line(r: &EpisodeRow) -> String {
         r.steps,
         r.imagined,
         r.itm_nodes,
-        r.wall_s
+        r.wall_s,
+        r.rollouts,
+        r.capped_rollouts
     )
 }
 
@@ -821,7 +844,7 @@ impl RunFiles {
         Ok(Self {
             metrics: open(
                 "metrics.csv",
-                "episode,env,ext_return,int_return,success,toppled,steps,imagined,itm_nodes,wall_s",
+                METRICS_HEADER,
             )?,
             losses: open(
                 "losses.csv",

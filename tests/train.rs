@@ -62,10 +62,21 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     assert_eq!(s.greedy_mean_return, Some(last[4].parse().unwrap()));
     let back = TrainConfig::load(&dir.join("config.toml")).unwrap();
     assert_eq!(back, cfg);
+    let header = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    assert_eq!(header.lines().next(), Some(lagrasp::train::METRICS_HEADER));
     let rows = read_csv(&dir.join("metrics.csv"));
     assert_eq!(rows.len(), 8);
+    let d_max = cfg.world_model.d_max as u64;
     for r in &rows {
-        assert_eq!(r.len(), 10);
+        assert_eq!(r.len(), 12);
+        // LA's rollouts: a capped one has D_max imagined steps, any other 1..D_max-1.
+        let [imagined, rollouts, capped] = [7, 10, 11].map(|k| r[k].parse::<u64>().unwrap());
+        assert!(
+            capped <= rollouts
+                && imagined >= d_max * capped + (rollouts - capped)
+                && imagined <= d_max * capped + (d_max - 1) * (rollouts - capped),
+            "{r:?}"
+        );
         let steps: u32 = r[6].parse().unwrap();
         assert!((1..=50).contains(&steps));
         let ret: f32 = r[2].parse().unwrap();
@@ -290,6 +301,22 @@ fn every_variant_of_a_seed_sees_the_same_random_warm_up() {
     assert_eq!(none_imagined, 0);
     assert!(stat_imagined > 0, "static imagined nothing");
     assert_eq!(none, stat);
+    // Static imagination's gate is always open: every real step starts a rollout, and a
+    // rollout stops short of D_max only at a predicted terminal reward. `none` starts none.
+    let rollouts = |variant: ImaginationKind| {
+        read_csv(&base.join(variant.name()).join("metrics.csv"))
+            .iter()
+            .map(|r| [6, 7, 10, 11].map(|k| r[k].parse::<u64>().unwrap()))
+            .collect::<Vec<_>>()
+    };
+    assert!(rollouts(ImaginationKind::None)
+        .iter()
+        .all(|&[_, _, rollouts, capped]| rollouts == 0 && capped == 0));
+    let d_max = TrainConfig::default().world_model.d_max as u64;
+    for [steps, imagined, rollouts, capped] in rollouts(ImaginationKind::Static) {
+        assert_eq!(rollouts, steps);
+        assert!(capped <= rollouts && imagined >= d_max * capped + (rollouts - capped));
+    }
     let _ = std::fs::remove_dir_all(&base);
 }
 
