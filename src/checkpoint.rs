@@ -390,6 +390,10 @@ mod tests {
         assert!(e.contains(&p.display().to_string()), "{e}");
 
         let good = thing().to_bytes().unwrap();
+        let newer = format!(
+            "format version {}; this build reads version {FORMAT_VERSION}",
+            FORMAT_VERSION + 1
+        );
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (good[..20].to_vec(), "shorter than the 40-byte header"),
             (good[..good.len() - 1].to_vec(), "truncated or corrupt"),
@@ -413,10 +417,10 @@ mod tests {
             (
                 {
                     let mut b = good.clone();
-                    b[8..12].copy_from_slice(&7u32.to_le_bytes());
+                    b[8..12].copy_from_slice(&(FORMAT_VERSION + 1).to_le_bytes());
                     b
                 },
-                "format version 7; this build reads version 6",
+                newer.as_str(),
             ),
         ];
         for (bytes, want) in cases {
