@@ -683,33 +683,23 @@ mod tests {
                 },
             ],
         };
+        // `run` in `dir`, with every episode's rollout counts set to `rollouts`.
+        let with_rollouts = |dir: &str, rollouts: Option<(f64, f64)>| Run {
+            dir: PathBuf::from(dir),
+            episodes: run
+                .episodes
+                .iter()
+                .map(|e| Episode { rollouts, ..*e })
+                .collect(),
+            ..run.clone()
+        };
         // An older run: no learner health, greedy evaluations or rollout counts logged.
         let unlogged = Run {
-            dir: PathBuf::from("runs/la-d7-s2"),
             end: None,
             greedy: Vec::new(),
-            episodes: run
-                .episodes
-                .iter()
-                .map(|e| Episode {
-                    rollouts: None,
-                    ..*e
-                })
-                .collect(),
-            ..run.clone()
+            ..with_rollouts("runs/la-d7-s2", None)
         };
-        let idle = Run {
-            dir: PathBuf::from("runs/la-d7-s3"),
-            episodes: run
-                .episodes
-                .iter()
-                .map(|e| Episode {
-                    rollouts: Some((0.0, 0.0)),
-                    ..*e
-                })
-                .collect(),
-            ..run.clone()
-        };
+        let idle = with_rollouts("runs/la-d7-s3", Some((0.0, 0.0)));
         let t = runs_table(&[run, unlogged, idle], 2);
         let rows: Vec<&str> = t.lines().skip(2).collect();
         // The last two episodes: 8 + 12 imagined in 2 + 3 rollouts, one of each at D_max.
