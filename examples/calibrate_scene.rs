@@ -27,8 +27,11 @@ fn set(v: &mut toml::Value, key: &str, val: &str) -> anyhow::Result<()> {
 }
 
 fn line(name: &str, s: &EvalSummary) {
+    let grips = s
+        .gripped_share
+        .map_or("-".to_string(), |g| format!("{:.1}%", 100.0 * g));
     println!(
-        "  {name:<22} success {:5.1}% topple {:5.1}% return {:+.2} steps {:.1}",
+        "  {name:<22} success {:5.1}% (gripped {grips}) topple {:5.1}% return {:+.2} steps {:.1}",
         100.0 * s.success_rate,
         100.0 * s.topple_rate,
         s.mean_return,

@@ -53,9 +53,11 @@ pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
 /// evaluation's fields. Version 4: the trainer's config gained `latent_bias_init`. Version 5: it
 /// gained `imagination_starts`. Version 6: the world model gained φ's running scale
 /// (`e_max_units`). Version 7: the trainer's per-episode totals gained the rollout counts of
-/// `metrics.csv` (`rollouts`, `capped_rollouts`). A kind whose payload did not change may still
-/// read older files ([`load_since`]).
-pub const FORMAT_VERSION: u32 = 7;
+/// `metrics.csv` (`rollouts`, `capped_rollouts`). Version 8: the trainer's config gained
+/// `target_updates` and `beta_anneal_episodes`, the world model's `model_steps`, the loss window
+/// the target-update and model-step counts, imagination its rejected-rollout count. A kind
+/// whose payload did not change may still read older files ([`load_since`]).
+pub const FORMAT_VERSION: u32 = 8;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.

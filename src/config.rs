@@ -14,6 +14,16 @@ use crate::agent::replay::PerConfig;
 use crate::imagination::ImaginationKind;
 use crate::world_model::WorldModelConfig;
 
+/// See [`TrainConfig::target_updates`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TargetUpdates {
+    /// One Polyak step per real transition (Algorithm 2 line 20).
+    PerTransition,
+    /// One after every pixel and every latent update (sessions 1-9).
+    PerUpdate,
+}
+
 /// The whole training configuration.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -41,7 +51,20 @@ pub struct TrainConfig {
     /// Latent actor/critic updates per real transition (§V: 15 per timestep).
     pub latent_updates_per_transition: f64,
     /// Updates start once a buffer holds this many transitions (not in the paper: one minibatch).
+    /// No update budget accrues before (nothing is banked for later).
     pub learning_starts: usize,
+    /// When the target networks f′ and V′ take a Polyak step at rate τ (Algorithm 2 line 20:
+    /// once per timestep of the one robot). `per-transition` (default, the paper): one step per
+    /// real transition once B_pixel holds `learning_starts`, after that lockstep's updates, so
+    /// N environments give N steps per lockstep. `per-update` (sessions 1-9): one after every
+    /// pixel and every latent update, 1 + 15 per transition at §V's ratios, an effective τ
+    /// about 16 times the paper's.
+    pub target_updates: TargetUpdates,
+    /// Episodes over which PER's β anneals from β0 to 1 (Schaul et al. 2016 anneal over the
+    /// run). 0 (default) means the run's `episodes` when it starts; the value is then written
+    /// into the run's config (`DIR/config.toml` and the checkpoint), so a resume that raises
+    /// `episodes` keeps the horizon and β never moves backwards (past it, β stays 1).
+    pub beta_anneal_episodes: usize,
     /// Environment steps (over all N environments) that act with uniform random actions in
     /// [-1, 1]² before the actor takes over; the networks and the world model train on them as
     /// on any other transitions. 0 (the paper) acts with the actor from the first step. Not in
@@ -107,6 +130,8 @@ impl Default for TrainConfig {
             ae_updates_per_transition: 1.0,
             latent_updates_per_transition: 15.0,
             learning_starts: 64,
+            target_updates: TargetUpdates::PerTransition,
+            beta_anneal_episodes: 0,
             random_steps: 0,
             imagination_starts: 0,
             intrinsic_weight: 1.0,
@@ -124,6 +149,15 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The config as a run starting now fixes it: `beta_anneal_episodes = 0` becomes the run's
+    /// `episodes`.
+    pub fn resolved(mut self) -> Self {
+        if self.beta_anneal_episodes == 0 {
+            self.beta_anneal_episodes = self.episodes;
+        }
+        self
+    }
+
     /// Reads a config file; errors name the file and the field.
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)

@@ -95,6 +95,10 @@ pub struct EpisodeRecord {
     pub steps: u32,
     pub success: bool,
     pub toppled: bool,
+    /// The episode's final step was a grasp attempt with fingers on both sides of the glass
+    /// through the check ([`crate::sim::StepOutcome::gripped`]); for a success, whether it was
+    /// a grip.
+    pub gripped: bool,
 }
 
 /// The summary `eval --json` prints.
@@ -105,6 +109,10 @@ pub struct EvalSummary {
     pub topple_rate: f64,
     pub mean_return: f64,
     pub mean_steps: f64,
+    /// Of the successes, the share with fingers on both sides of the glass through the check
+    /// (`null` without successes): 1.0 under `success_test = "grip"` by construction; under
+    /// `distance` it says how many "successes" were grips and not pushes.
+    pub gripped_share: Option<f64>,
 }
 
 impl EvalSummary {
@@ -116,6 +124,11 @@ impl EvalSummary {
             topple_rate: r.iter().filter(|e| e.toppled).count() as f64 / n,
             mean_return: r.iter().map(|e| e.ext_return as f64).sum::<f64>() / n,
             mean_steps: r.iter().map(|e| e.steps as f64).sum::<f64>() / n,
+            gripped_share: {
+                let wins = r.iter().filter(|e| e.success).count();
+                let grips = r.iter().filter(|e| e.success && e.gripped).count();
+                (wins > 0).then(|| grips as f64 / wins as f64)
+            },
         }
     }
 }
@@ -164,6 +177,7 @@ pub fn run_episodes_with(
                     steps: o.episode_steps,
                     success: o.success,
                     toppled: o.toppled,
+                    gripped: o.gripped,
                 });
             }
         }

@@ -88,6 +88,10 @@ pub struct Imagination {
     clamp_latent: bool,
     terminal_reward: f32,
     rngs: Vec<Pcg64>,
+    /// Rollouts ended so far at an imagined step that was not stored: φ̂ or r̂ not finite, or
+    /// φ̂ matched no node ([`Self::rejected`]).
+    #[serde(default)]
+    rejected: u64,
 }
 
 impl crate::checkpoint::Checkpoint for Imagination {
@@ -109,7 +113,14 @@ impl Imagination {
             rngs: (0..envs)
                 .map(|e| Pcg64::seed_from_u64(env_seed(seed ^ IMAGINATION_SEED_SALT, e as u64)))
                 .collect(),
+            rejected: 0,
         }
+    }
+
+    /// Rollouts ended so far, over the run, at an imagined step that was not stored because
+    /// φ̂ or r̂ was not finite or φ̂ matched no ITM node (`losses.csv`'s `imagined_rejected`).
+    pub fn rejected(&self) -> u64 {
+        self.rejected
     }
 
     pub fn kind(&self) -> ImaginationKind {
@@ -198,6 +209,13 @@ impl Imagination {
             let mut still = Vec::with_capacity(active.len());
             for (k, &e) in active.iter().enumerate() {
                 let reward = outs[k][LATENT_DIM];
+                // A φ̂ or r̂ that is not finite (a non-finite φ̂ matches no node) ends the
+                // rollout before it is stored: B_latent holds only transitions a latent update
+                // can learn from.
+                let Some((m, _)) = matched[k].filter(|_| reward.is_finite()) else {
+                    self.rejected += 1;
+                    continue;
+                };
                 let terminal = self.terminal_reward > 0.0 && reward.abs() >= self.terminal_reward;
                 out.push(ImaginedTransition {
                     phi: phi[e],
@@ -214,8 +232,6 @@ impl Imagination {
                 if terminal {
                     continue;
                 }
-                // A non-finite prediction matches no node: the rollout ends there.
-                let Some((m, _)) = matched[k] else { continue };
                 node[e] = m;
                 if level + 1 < self.d_max && self.gate(e, wm, m) {
                     still.push(e);
@@ -312,9 +328,10 @@ mod tests {
         assert_eq!(o[LATENT_DIM], t.reward);
     }
 
-    /// φ̂ is clamped to φ's range (a NaN stays NaN and ends the rollout), and a predicted
-    /// terminal reward ends the rollout as a terminal transition; with both rules off the
-    /// prediction is stored as it is and the rollout runs to D_max.
+    /// φ̂ is clamped to φ's range (a NaN stays NaN and ends the rollout before it is stored,
+    /// counted as rejected), and a predicted terminal reward ends the rollout as a terminal
+    /// transition; with both rules off the prediction is stored as it is and the rollout runs
+    /// to D_max.
     #[test]
     fn clamped_latents_and_predicted_terminals() {
         let cfg = WorldModelConfig {
@@ -327,7 +344,8 @@ mod tests {
         // predicts a grasp (r̂ = 9) and environment 1's a NaN.
         let run = |cfg: &WorldModelConfig| {
             let (mut out, mut level) = (Vec::new(), 0);
-            let d = Imagination::new(ImaginationKind::Static, cfg, 3, 1).rollouts_with(
+            let mut im = Imagination::new(ImaginationKind::Static, cfg, 3, 1);
+            let d = im.rollouts_with(
                 &wm,
                 &starts,
                 zero_actor,
@@ -344,17 +362,18 @@ mod tests {
                 },
                 &mut out,
             );
-            (d, out)
+            (d, out, im.rejected())
         };
-        let (d, out) = run(&cfg);
-        assert_eq!(d, vec![1, 1, 7], "a terminal, a NaN, a full rollout");
+        let (d, out, rejected) = run(&cfg);
+        assert_eq!(d, vec![1, 0, 7], "a terminal, a NaN, a full rollout");
+        assert_eq!(rejected, 1, "the NaN step was rejected");
         assert_eq!(
             (first_of(&out, 0).terminal, first_of(&out, 0).reward),
             (1, 9.0)
         );
         assert_eq!(first_of(&out, 0).next_phi[0], 0.0, "clamped");
-        let nan = first_of(&out, 1);
-        assert!(nan.next_phi[1].is_nan() && nan.terminal == 0);
+        assert!(out.iter().all(|t| t.env != 1), "the NaN step is not stored");
+        assert!(out.iter().all(|t| t.next_phi.iter().all(|x| x.is_finite())));
         assert!(out.iter().filter(|t| t.env == 2).all(|t| t.terminal == 0));
         assert!(out.iter().all(|t| t.next_phi[0] >= 0.0));
         let off = WorldModelConfig {
@@ -362,8 +381,8 @@ mod tests {
             imagined_terminal_reward: 0.0,
             ..cfg
         };
-        let (d, out) = run(&off);
-        assert_eq!(d, vec![7, 1, 7]);
+        let (d, out, rejected) = run(&off);
+        assert_eq!((d, rejected), (vec![7, 0, 7], 1));
         assert!(out.iter().all(|t| t.terminal == 0));
         assert_eq!(first_of(&out, 0).next_phi[0], -0.4);
     }

@@ -545,8 +545,11 @@ fn main() -> Result<()> {
             if json {
                 println!("{}", serde_json::to_string(&s)?);
             } else {
+                let grips = s.gripped_share.map_or(String::new(), |g| {
+                    format!(" ({:.1}% of them gripped)", 100.0 * g)
+                });
                 println!(
-                    "policy {policy}: {} episodes, success {:.1}%, toppled {:.1}%, mean return {:.3}, mean steps {:.2} ({:.1} s)",
+                    "policy {policy}: {} episodes, success {:.1}%{grips}, toppled {:.1}%, mean return {:.3}, mean steps {:.2} ({:.1} s)",
                     s.episodes,
                     100.0 * s.success_rate,
                     100.0 * s.topple_rate,

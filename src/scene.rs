@@ -60,10 +60,12 @@ pub struct TaskSpec {
     pub check_rotation_deg: f32,
     /// Tilt of the glass's axis from vertical past which it counts as toppled (not in the paper).
     pub topple_tilt_deg: f32,
-    /// Which way the check rotation turns (§V is ambiguous, so this is a field):
-    /// `opposite_last_move` (§V read literally: opposite to the shoulder's last move) or
-    /// `toward_start` (always back towards the episode's start angle, i.e. out of the hand's
-    /// opening, so only a grip carries the glass).
+    /// Which way the check rotation turns (§V's "in the opposite direction to that of its newly
+    /// attained position" is ambiguous, so this is a field): `toward_start` (back towards where
+    /// the arm came from, the episode's start angle: out of the hand's opening, so the palm
+    /// cannot push the glass and only a grip carries it; every embedded scene) or
+    /// `opposite_last_move` (opposite to the shoulder's last move: after a move back, the check
+    /// pushes the glass ahead with the palm).
     pub check_direction: CheckDirection,
     /// What the shoulder does in a step that closes the hand (a_hand > 0; §V does not say):
     /// `move_then_close` (a_shoulder moves it, then the hand closes, as in every scene before
@@ -72,6 +74,22 @@ pub struct TaskSpec {
     /// at the moment of closing). Absent in older scene files, which meant `move_then_close`.
     #[serde(default)]
     pub close_motion: CloseMotion,
+    /// What the check must find for a grasp to succeed (§V names only the distance, so this
+    /// is a field): `distance` (§V read alone: the glass-to-hand centre distance is below
+    /// `success_distance` after the check) or `grip` (that, and the thumb and at least one
+    /// index finger touch the glass, rapier's active contact pairs, on every physics step of
+    /// the check: fingers on both sides of it carry it). Every embedded scene uses `grip`:
+    /// under `distance` a palm that pushed the glass along passed the test
+    /// (docs/RESULTS.md, "Success means a grasp").
+    pub success_test: SuccessTest,
+}
+
+/// See [`TaskSpec::success_test`].
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SuccessTest {
+    Distance,
+    Grip,
 }
 
 /// See [`TaskSpec::close_motion`].
@@ -477,7 +495,26 @@ mod tests {
     }
 
     #[test]
-    fn the_calibrated_scene_differs_from_the_author_scene_in_six_fields() {
+    fn every_embedded_scene_ships_the_grip_test_turning_towards_the_start() {
+        for (name, _) in EMBEDDED_SCENES {
+            let s = SceneSpec::embedded(name).unwrap();
+            assert_eq!(s.task.success_test, SuccessTest::Grip, "{name}");
+            assert_eq!(
+                s.task.check_direction,
+                CheckDirection::TowardStart,
+                "{name}"
+            );
+        }
+        // The field is required: a scene file without it names it.
+        let text = DEFAULT_SCENE_TOML.replace("success_test = \"grip\"\n", "");
+        let err = SceneSpec::from_toml_str(&text, "old.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("success_test"), "{err}");
+    }
+
+    #[test]
+    fn the_calibrated_scene_differs_from_the_author_scene_in_nine_fields() {
         let a = SceneSpec::embedded("nico_grasp_author").unwrap();
         let mut c = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
         assert_eq!(a.task.close_motion, CloseMotion::MoveThenClose);
@@ -490,6 +527,12 @@ mod tests {
         c.arm.link_mass = a.arm.link_mass;
         c.camera.eye = a.camera.eye;
         c.camera.target = a.camera.target;
+        assert!(c.task.topple_tilt_deg < a.task.topple_tilt_deg);
+        c.task.topple_tilt_deg = a.task.topple_tilt_deg;
+        assert!(c.arm.shoulder[1] < a.arm.shoulder[1]);
+        c.arm.shoulder = a.arm.shoulder;
+        assert!(c.hand.close_deg > a.hand.close_deg);
+        c.hand.close_deg = a.hand.close_deg;
         assert_eq!(c, a);
     }
 

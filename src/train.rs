@@ -5,13 +5,14 @@
 //! 2. act: a_t = clip(Ac(φ_t) + N(0, σ²)) (§V: σ = 0.35);
 //! 3. step the VecEnv (rapier), render s_{t+1} (the final frame where an episode ended);
 //! 4. encode φ_{t+1}; the world model observes (φ_t, a_t, r_ext, φ_{t+1}): ITM update, local-model
-//!    errors, LP, e_per → r_int (Eq. 6-8), and its 10 local-model steps (§V);
+//!    errors, LP, e_per → r_int (Eq. 6-8), and 10 local-model steps per transition (§V);
 //! 5. store the pixel transition in B_pixel and the latent one in B_latent, with r = r_ext + r_int;
 //! 6. imagine from (n_t, φ_t) for every environment (`la` / `static` / `none`, Algorithm 1) into
 //!    B_latent;
 //! 7. update: encoder/decoder/critic on minibatches of B_pixel (Eq. 5) and the critic head and
-//!    CACLA actor on minibatches of B_latent (Eq. 2-4), at the configured ratios per transition;
-//!    Polyak-average the target critic after each critic update;
+//!    CACLA actor on minibatches of B_latent (Eq. 2-4), at the configured ratios per transition
+//!    (none before a buffer holds `learning_starts`); then one Polyak step of the targets f′ and
+//!    V′ per real transition (Algorithm 2 line 20; `target_updates`);
 //! 8. account finished episodes: one row each in `metrics.csv`.
 //!
 //! Architecture Invariant: this is the only module that wires sim, render, world model,
@@ -28,7 +29,7 @@ use rand_pcg::Pcg64;
 
 use crate::agent::cacla::{LatentBatch, Learner, LearnerBackend, PixelBatch};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
-use crate::config::TrainConfig;
+use crate::config::{TargetUpdates, TrainConfig};
 use crate::gpu::ComputeDevice;
 use crate::imagination::{Imagination, ImaginedTransition};
 use crate::render::{Renderer, FRAME_LEN};
@@ -121,6 +122,10 @@ pub struct Losses {
     /// Updates since the run began.
     pub ae_updates: u64,
     pub latent_updates: u64,
+    /// Polyak steps of the target networks since the run began (`target_updates`).
+    pub target_updates: u64,
+    /// Optimisation steps on the local models since the run began (`model_steps`).
+    pub model_steps: u64,
 }
 
 impl Losses {
@@ -146,6 +151,8 @@ impl Losses {
         *self = Self {
             ae_updates: self.ae_updates,
             latent_updates: self.latent_updates,
+            target_updates: self.target_updates,
+            model_steps: self.model_steps,
             ..Self::default()
         };
         row
@@ -298,6 +305,7 @@ struct TrainerState {
 impl Trainer {
     /// A fresh run: environments, renderer, networks, world model and buffers, all seeded.
     pub fn new(cfg: TrainConfig, scene: &SceneSpec, device: &ComputeDevice) -> Result<Self> {
+        let cfg = cfg.resolved();
         cfg.validate()?;
         let n = cfg.envs;
         let threads = crate::sim::threads_or_all(cfg.threads);
@@ -392,7 +400,8 @@ impl Trainer {
         episodes: Option<usize>,
     ) -> Result<Self> {
         let st: TrainerState = crate::checkpoint::load(path, CHECKPOINT_KIND)?;
-        let mut cfg = st.cfg;
+        // Resolved before `episodes` changes: β's horizon stays the run's first target.
+        let mut cfg = st.cfg.resolved();
         if let Some(e) = episodes {
             cfg.episodes = e;
         }
@@ -461,11 +470,11 @@ impl Trainer {
         Ok(crate::eval::EvalSummary::from_records(&records))
     }
 
-    /// β of PER, annealed over the run's episodes.
+    /// β of PER, annealed over `beta_anneal_episodes` (the run's first target): a resume that
+    /// raises the target does not rewind it.
     fn beta(&self) -> f64 {
-        self.cfg
-            .per
-            .beta(self.episodes as f64 / self.cfg.episodes as f64)
+        let horizon = self.cfg.beta_anneal_episodes.max(1) as f64;
+        self.cfg.per.beta(self.episodes as f64 / horizon)
     }
 
     /// One lockstep of all N environments (steps 1-8 of the module doc); returns the episodes
@@ -523,6 +532,7 @@ impl Trainer {
             next_phi: &phi_next,
             terminal: &terminal,
         })?;
+        self.losses.model_steps += report.model_steps;
 
         // 5. Store the real transitions, r = r_ext + w·r_int.
         for e in 0..n {
@@ -589,16 +599,29 @@ impl Trainer {
             });
         }
 
-        // 7. Network updates at the configured ratios per real transition.
-        self.ae_budget += n as f64 * self.cfg.ae_updates_per_transition;
-        self.latent_budget += n as f64 * self.cfg.latent_updates_per_transition;
-        while self.ae_budget >= 1.0 && self.b_pixel.len() >= self.cfg.learning_starts {
-            self.ae_budget -= 1.0;
-            self.pixel_update()?;
+        // 7. Network updates at the configured ratios per real transition (Algorithm 2 lines
+        //    18-19), once a buffer holds `learning_starts` transitions; nothing accrues before.
+        //    Then line 20: one target update per real transition.
+        let learning = self.b_pixel.len() >= self.cfg.learning_starts;
+        if learning {
+            self.ae_budget += n as f64 * self.cfg.ae_updates_per_transition;
+            while self.ae_budget >= 1.0 {
+                self.ae_budget -= 1.0;
+                self.pixel_update()?;
+            }
         }
-        while self.latent_budget >= 1.0 && self.b_latent.len() >= self.cfg.learning_starts {
-            self.latent_budget -= 1.0;
-            self.latent_update()?;
+        if self.b_latent.len() >= self.cfg.learning_starts {
+            self.latent_budget += n as f64 * self.cfg.latent_updates_per_transition;
+            while self.latent_budget >= 1.0 {
+                self.latent_budget -= 1.0;
+                self.latent_update()?;
+            }
+        }
+        if learning && self.cfg.target_updates == TargetUpdates::PerTransition {
+            for _ in 0..n {
+                self.learner.update_target();
+            }
+            self.losses.target_updates += n as u64;
         }
         self.env_steps += n as u64;
 
@@ -659,7 +682,7 @@ impl Trainer {
         for (&i, &d) in s.index.iter().zip(&st.td_error) {
             self.b_pixel.per.update(i, d);
         }
-        self.learner.update_target();
+        self.update_target_after_update();
         self.losses.rec += st.rec_loss as f64;
         self.losses.critic += st.critic_loss as f64;
         self.losses.window_ae += 1;
@@ -694,12 +717,20 @@ impl Trainer {
         for (&i, &d) in s.index.iter().zip(&st.td_error) {
             self.b_latent.per.update(i, d);
         }
-        self.learner.update_target();
+        self.update_target_after_update();
         self.losses.latent_critic += st.critic_loss as f64;
         self.losses.actor += st.actor_loss as f64;
         self.losses.window_latent += 1;
         self.losses.latent_updates += 1;
         Ok(())
+    }
+
+    /// `target_updates = "per-update"`: a target update after each network update.
+    fn update_target_after_update(&mut self) {
+        if self.cfg.target_updates == TargetUpdates::PerUpdate {
+            self.learner.update_target();
+            self.losses.target_updates += 1;
+        }
     }
 
     /// Seconds of training so far (over every process of a resumed run).
@@ -822,6 +853,14 @@ pub struct RunFiles {
     eval: BufWriter<File>,
 }
 
+/// The header of `losses.csv`: one row per step that ended an episode. The means since the
+/// previous row of the losses and of φ's health, the counts since the run began of pixel and
+/// latent updates, target updates (`target_updates`), local-model steps (`model_steps`) and
+/// imagined rollouts ended at a step that was not stored (`imagined_rejected`: φ̂ or r̂ not
+/// finite, or φ̂ matched no node), and the ITM threshold. The last three were added in
+/// session 10; readers take columns by name.
+pub const LOSSES_HEADER: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected";
+
 /// The header of `eval.csv`: one row per greedy evaluation (`eval_every`), after `episodes`
 /// training episodes and `env_steps` environment steps.
 pub const EVAL_HEADER: &str = "episodes,env_steps,success_rate,topple_rate,mean_return,mean_steps";
@@ -842,14 +881,8 @@ impl RunFiles {
             Ok(f)
         };
         Ok(Self {
-            metrics: open(
-                "metrics.csv",
-                METRICS_HEADER,
-            )?,
-            losses: open(
-                "losses.csv",
-                "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold",
-            )?,
+            metrics: open("metrics.csv", METRICS_HEADER)?,
+            losses: open("losses.csv", LOSSES_HEADER)?,
             eval: open("eval.csv", EVAL_HEADER)?,
             dir: dir.to_path_buf(),
         })
@@ -902,11 +935,13 @@ impl RunFiles {
     pub fn losses(&mut self, t: &mut Trainer) -> Result<()> {
         let (env_steps, episodes) = (t.env_steps, t.episodes);
         let (ae, latent) = (t.losses.ae_updates, t.losses.latent_updates);
+        let (targets, model_steps) = (t.losses.target_updates, t.losses.model_steps);
+        let rejected = t.imagination.rejected();
         let [rec, critic, latent_critic, actor, live, spread, cv] = t.losses.take_row();
         let threshold = t.world_model.threshold_sq();
         writeln!(
             self.losses,
-            "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv},{threshold}"
+            "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv},{threshold},{targets},{model_steps},{rejected}"
         )?;
         Ok(())
     }
@@ -986,6 +1021,7 @@ pub fn run(
         let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows, t.eval_rows)?;
         (t, files)
     } else {
+        let cfg = cfg.resolved();
         let files = RunFiles::create(out, &cfg)?;
         scene.save(&saved_scene)?;
         // A new run in a reused directory must not inherit an older run's rows.

@@ -3,10 +3,12 @@
 
 use std::sync::Arc;
 
-use lagrasp::eval::{run_episodes, EvalPolicy};
-use lagrasp::policy::{scripted_action, BaselinePolicy};
+use lagrasp::eval::{run_episodes, run_episodes_with, EvalPolicy};
+use lagrasp::policy::{
+    aimed_action, scripted_action, BaselinePolicy, SCRIPTED_CLOSE_TOLERANCE_DEG,
+};
 use lagrasp::render::cpu::CpuRenderer;
-use lagrasp::scene::{SceneSpec, DEFAULT_SCENE_TOML};
+use lagrasp::scene::{SceneSpec, SuccessTest, DEFAULT_SCENE_TOML, EMBEDDED_SCENES};
 use lagrasp::sim::{GraspWorld, Phase, Schedule, VecEnv};
 
 fn scene() -> Arc<SceneSpec> {
@@ -51,7 +53,6 @@ fn scripted_grasps_are_held(name: &str) -> usize {
     let mut held = 0;
     for seed in 0..5 {
         let mut w = GraspWorld::new(sc.clone(), seed);
-        let start = w.glass_centre();
         let (success, trace) = scripted_episode(&mut w);
         if !success {
             continue;
@@ -69,21 +70,25 @@ fn scripted_grasps_are_held(name: &str) -> usize {
         // the default scene).
         let hand_travel = before.hand_centre.distance(last.hand_centre);
         let glass_travel = before.glass.distance(last.glass);
-        // At least half the commanded arc (a held glass slows the arm), and more than the
-        // success distance minus the hand-glass height offset, so an unheld glass would fail.
-        let arc = sc.hand.reach * sc.task.check_rotation_deg.to_radians();
+        // Of the commanded arc (0.10 m at reach 0.3 m, 0.06 m at 0.17 m) a held glass dragging
+        // on the table lets the arm turn only part: seeds 0-9 of the calibrated scene moved the
+        // hand 2.2-4.6 cm and the glass 2.0-4.7 cm with it, with all three fingers on it
+        // (the default scene: 9.3 and 6.7 cm). At least half the success distance, so the check
+        // tests something: a glass left standing would not move at all.
+        let half = 0.5 * sc.task.success_distance;
         assert!(
-            hand_travel > 0.5 * arc && hand_travel > 0.03,
+            hand_travel > half,
             "{name}, seed {seed}: the hand moved only {hand_travel} m"
         );
         assert!(
             glass_travel > 0.6 * hand_travel,
             "{name}, seed {seed}: glass moved {glass_travel} m, hand {hand_travel} m"
         );
+        // The check turns back towards the start, where the approach came from: the glass
+        // goes back with the hand (so where it ends is not a measure; how far it went is).
         assert!(
-            last.glass.distance(start) > 0.4 * arc,
-            "{name}, seed {seed}: the glass ended {} m from its start",
-            last.glass.distance(start)
+            glass_travel > half,
+            "{name}, seed {seed}: the glass moved {glass_travel} m in the check"
         );
         // ... staying in the hand ...
         for r in &check {
@@ -102,29 +107,114 @@ fn scripted_grasps_are_held(name: &str) -> usize {
     held
 }
 
+/// Episodes of every control below: "never" is measured over at least this many.
+const CONTROL_EPISODES: usize = 1000;
+
+/// Successes of `episodes` episodes on `sc`, with actions from `act` (16 environments, 2
+/// threads, seed 11).
+fn successes(
+    sc: &SceneSpec,
+    episodes: usize,
+    act: impl FnMut(&VecEnv, &mut Vec<[f32; 2]>) -> anyhow::Result<()>,
+) -> usize {
+    let rec = run_episodes_with(sc, episodes, 16, 11, 2, act).unwrap();
+    assert_eq!(rec.len(), episodes);
+    rec.iter().filter(|r| r.success).count()
+}
+
+/// The shipped scene `name` with exactly one change: the fingers' close target is the open
+/// angle, so the hand never closes (the check direction and success test stay as shipped).
+fn open_hand(name: &str) -> SceneSpec {
+    let mut sc = SceneSpec::embedded(name).unwrap();
+    sc.hand.close_deg = -sc.hand.open_deg;
+    sc
+}
+
+fn random(envs: usize) -> impl FnMut(&VecEnv, &mut Vec<[f32; 2]>) -> anyhow::Result<()> {
+    let mut pol = BaselinePolicy::parse("random", envs, 11).unwrap();
+    move |env, out| {
+        pol.act(env, out);
+        Ok(())
+    }
+}
+
+fn scripted(env: &VecEnv, out: &mut Vec<[f32; 2]>) -> anyhow::Result<()> {
+    BaselinePolicy::Scripted.act(env, out);
+    Ok(())
+}
+
 #[test]
-fn without_closing_fingers_the_glass_does_not_follow() {
-    // Control for the test above: the same scripted policy with fingers that stay open (the
-    // close target equals the open angle) and a check that always drags out of the opening
-    // never succeeds: success is not decided by anything but contacts.
+fn a_hand_that_never_closes_never_succeeds_on_any_embedded_scene() {
+    // The control changes one thing from each shipped scene: the fingers stay open. Under
+    // uniform random actions and under the scripted oracle it must never succeed, in 1,000
+    // episodes each: success is decided by a grip, not by a palm that pushed the glass along.
+    for (name, _) in EMBEDDED_SCENES {
+        let sc = open_hand(name);
+        let wins = successes(&sc, CONTROL_EPISODES, random(16));
+        assert_eq!(
+            wins, 0,
+            "{name}: an open hand succeeded under random actions"
+        );
+        let wins = successes(&sc, CONTROL_EPISODES, scripted);
+        assert_eq!(
+            wins, 0,
+            "{name}: an open hand succeeded under the scripted oracle"
+        );
+    }
+}
+
+#[test]
+fn the_distance_test_alone_credits_an_open_hand() {
+    // Why the shipped scenes use `success_test = "grip"`: the same open-hand control on the
+    // calibrated scene under §V's distance test read alone (the one change back) "succeeds"
+    // (73% under random actions and the literal check direction, 4% with the check turned
+    // towards the start; docs/RESULTS.md). So the control above can fail.
+    let mut sc = open_hand("nico_grasp_calibrated");
+    assert_eq!(sc.task.success_test, SuccessTest::Grip);
+    sc.task.success_test = SuccessTest::Distance;
+    let wins = successes(&sc, 300, random(16));
+    assert!(wins > 0, "the distance test never credited an open hand");
+}
+
+#[test]
+fn a_hand_that_closes_before_the_glass_is_between_its_fingers_never_succeeds() {
+    // The scripted oracle aimed short of the glass, far enough that the glass's near edge is
+    // still beyond the finger tips when the hand closes (the fingers reach `finger_length`
+    // from their hinges, `glass.radius + palm_gap` behind the hand centre). One change from the
+    // oracle: its aim. With the glass between the fingers (aim 0) it succeeds (the test below).
+    for (name, _) in EMBEDDED_SCENES {
+        let sc = SceneSpec::embedded(name).unwrap();
+        let h = &sc.hand;
+        let margin = ((h.finger_length - h.palm_gap) / h.reach).to_degrees() + 1.0;
+        let wins = successes(&sc, CONTROL_EPISODES, |env, out| {
+            out.clear();
+            out.extend(env.worlds().iter().map(|w| {
+                let max_step = w.scene().arm.max_step_deg;
+                aimed_action(
+                    &w.privileged(),
+                    max_step,
+                    margin,
+                    SCRIPTED_CLOSE_TOLERANCE_DEG,
+                )
+            }));
+            Ok(())
+        });
+        assert_eq!(
+            wins, 0,
+            "{name}: a hand closed {margin}° short of the glass succeeded"
+        );
+    }
+}
+
+#[test]
+fn the_scripted_oracle_succeeds_in_95_percent_without_noise() {
     for name in GRASP_SCENES {
-        let text = SceneSpec::embedded_toml(name)
-            .unwrap()
-            .replace("close_deg = 40.0", "close_deg = -16.0")
-            .replace(
-                "check_direction = \"opposite_last_move\"",
-                "check_direction = \"toward_start\"",
-            );
-        assert_ne!(text, SceneSpec::embedded_toml(name).unwrap());
-        let sc = Arc::new(SceneSpec::from_toml_str(&text, "open-hand").unwrap());
-        for seed in 0..5 {
-            let mut w = GraspWorld::new(sc.clone(), seed);
-            let (success, _) = scripted_episode(&mut w);
-            assert!(
-                !success,
-                "{name}, seed {seed}: an open hand 'grasped' the glass"
-            );
-        }
+        let sc = SceneSpec::embedded(name).unwrap();
+        let wins = successes(&sc, 300, scripted);
+        assert!(
+            wins >= 285,
+            "{name}: the oracle succeeded in {wins} of 300 episodes"
+        );
     }
 }
 

@@ -61,7 +61,11 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     assert_eq!(s.greedy_success_rate, Some(last[2].parse().unwrap()));
     assert_eq!(s.greedy_mean_return, Some(last[4].parse().unwrap()));
     let back = TrainConfig::load(&dir.join("config.toml")).unwrap();
-    assert_eq!(back, cfg);
+    assert_eq!(
+        back.beta_anneal_episodes, 8,
+        "β's horizon is the first target"
+    );
+    assert_eq!(back, cfg.clone().resolved());
     let header = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
     assert_eq!(header.lines().next(), Some(lagrasp::train::METRICS_HEADER));
     let rows = read_csv(&dir.join("metrics.csv"));
@@ -98,7 +102,7 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     // relative spread, and the ITM's threshold at the row's step.
     let mut with_losses = 0;
     for r in &losses {
-        assert_eq!(r.len(), 12, "{r:?}");
+        assert_eq!(r.len(), 15, "{r:?}");
         for v in r[2..6].iter().filter(|v| !v.is_empty()) {
             let x: f32 = v.parse().unwrap();
             assert!(x.is_finite() && x >= 0.0, "loss {x}");
@@ -392,4 +396,66 @@ fn raising_a_finished_runs_target_loses_no_episode() {
     episodes.sort();
     assert_eq!(episodes, (0..14).collect::<Vec<_>>());
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The last row of `losses.csv` of a short run of `cfg`, by column name.
+fn last_losses(cfg: TrainConfig, name: &str) -> std::collections::HashMap<String, u64> {
+    let dir = std::env::temp_dir().join(format!("lagrasp-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let sc = SceneSpec::default_scene();
+    lagrasp::train::run(cfg, &sc, &ComputeDevice::Cpu, &dir, &RunOptions::default()).unwrap();
+    let text = std::fs::read_to_string(dir.join("losses.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let last: Vec<&str> = text.lines().last().unwrap().split(',').collect();
+    let _ = std::fs::remove_dir_all(&dir);
+    header
+        .iter()
+        .zip(&last)
+        .filter_map(|(h, v)| v.parse().ok().map(|v| (h.to_string(), v)))
+        .collect()
+}
+
+#[test]
+fn updates_follow_algorithm_2_per_real_transition() {
+    // §V's ratios per real transition over N = 4 environments, no imagination (so B_latent
+    // holds only real transitions): learning starts in the lockstep that brings B_pixel to
+    // `learning_starts` = 16, i.e. after 12 earlier transitions, and from then on each real
+    // transition gets one Eq. 5 update, 15 latent updates and one target update (Algorithm 2
+    // lines 18-20), with nothing banked from before; every transition gives its node 10
+    // local-model steps.
+    let cfg = TrainConfig {
+        episodes: 4,
+        variant: ImaginationKind::None,
+        ae_updates_per_transition: 1.0,
+        latent_updates_per_transition: 15.0,
+        checkpoint_every: 100,
+        eval_every: 0,
+        ..small_config(9)
+    };
+    let before = (cfg.learning_starts - cfg.envs) as u64;
+    let l = last_losses(cfg.clone(), "ratios");
+    let learning = l["env_steps"] - before;
+    assert!(learning > 0, "{l:?}");
+    assert_eq!(l["target_updates"], learning, "{l:?}");
+    assert_eq!(l["ae_updates"], learning, "{l:?}");
+    assert_eq!(l["latent_updates"], 15 * learning, "{l:?}");
+    assert_eq!(l["model_steps"], 10 * l["env_steps"], "{l:?}");
+    assert_eq!(l["imagined_rejected"], 0, "{l:?}");
+    // The readings of sessions 1-9: a target update after every update, 10 model steps per
+    // node touched in a lockstep (fewer than 10 per transition when environments share a node).
+    let old = TrainConfig {
+        target_updates: lagrasp::config::TargetUpdates::PerUpdate,
+        world_model: lagrasp::world_model::WorldModelConfig {
+            model_steps: lagrasp::world_model::ModelSteps::PerNode,
+            ..cfg.world_model.clone()
+        },
+        ..cfg
+    };
+    let l = last_losses(old, "ratios-old");
+    assert_eq!(
+        l["target_updates"],
+        l["ae_updates"] + l["latent_updates"],
+        "{l:?}"
+    );
+    assert!(l["model_steps"] < 10 * l["env_steps"], "{l:?}");
 }

@@ -342,3 +342,50 @@ fn bad_inputs_are_errors() {
     let e = WorldModel::new(bad, 1).err().unwrap().to_string();
     assert!(e.contains("`d_max`"), "{e}");
 }
+
+#[test]
+fn one_and_eight_environments_give_a_node_the_same_model_steps_per_transition() {
+    // §V: 10 steps on M and R per timestep of the one robot. Eight transitions that reach one
+    // node in one lockstep give it 80 steps, as eight lone timesteps do; `per-node` (sessions
+    // 1-9) gave them 10.
+    let lin = Linear::new(4);
+    let mut rng = Pcg64::seed_from_u64(5);
+    let batch: Vec<(Latent, Action)> = (0..8)
+        .map(|_| {
+            (
+                std::array::from_fn(|_| rng.random_range(0.0..0.3)),
+                std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+            )
+        })
+        .collect();
+    let observe = |wm: &mut WorldModel, items: &[(Latent, Action)]| {
+        let phi: Vec<Latent> = items.iter().map(|x| x.0).collect();
+        let action: Vec<Action> = items.iter().map(|x| x.1).collect();
+        let (next_phi, r_ext): (Vec<Latent>, Vec<f32>) =
+            items.iter().map(|(p, a)| lin.step(p, a)).unzip();
+        let rep = wm
+            .observe(&StepInputs {
+                phi: &phi,
+                action: &action,
+                r_ext: &r_ext,
+                next_phi: &next_phi,
+                terminal: &vec![false; items.len()],
+            })
+            .unwrap();
+        assert!(rep.nodes.iter().all(|&n| n == rep.nodes[0]), "one node");
+        rep.model_steps
+    };
+    let cfg = one_node(ImaginationScale::LifeMax);
+    assert_eq!(cfg.train_steps, 10);
+    let mut lockstep = WorldModel::new(cfg.clone(), 1).unwrap();
+    assert_eq!(observe(&mut lockstep, &batch), 80);
+    let mut alone = WorldModel::new(cfg.clone(), 1).unwrap();
+    let one_by_one: u64 = batch.iter().map(|x| observe(&mut alone, &[*x])).sum();
+    assert_eq!(one_by_one, 80);
+    let per_node = WorldModelConfig {
+        model_steps: lagrasp::world_model::ModelSteps::PerNode,
+        ..cfg
+    };
+    let mut old = WorldModel::new(per_node, 1).unwrap();
+    assert_eq!(observe(&mut old, &batch), 10);
+}

@@ -18,7 +18,7 @@ use rand_pcg::Pcg64;
 use rapier3d::prelude::*;
 
 use crate::render::{Primitive, KIND_BOX, KIND_CAPSULE, KIND_CYLINDER};
-use crate::scene::{CheckDirection, CloseMotion, SceneSpec};
+use crate::scene::{CheckDirection, CloseMotion, SceneSpec, SuccessTest};
 
 /// What one agent step produced.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -34,6 +34,11 @@ pub struct StepOutcome {
     pub toppled: bool,
     /// The hand was closed this step, which runs the success test.
     pub grasp_attempt: bool,
+    /// In a grasp attempt: the thumb and at least one index finger touched the glass on every
+    /// physics step of the check rotation (fingers on both sides of it), whatever the scene's
+    /// `success_test` ([`GraspWorld::gripping`]). Measured for every attempt, so that a run
+    /// under the `distance` test can say how many of its successes were grips.
+    pub gripped: bool,
     /// Physics steps this agent step ran.
     pub physics_steps: u32,
     /// Agent steps in the episode so far, this one included.
@@ -239,9 +244,11 @@ impl GraspWorld {
     /// counts as 0). The shoulder target moves by `max_step_deg * a_shoulder`, clamped to the
     /// joint range (unless a_hand > 0 and the scene's `close_motion` is `hold`: then the shoulder
     /// stays), and the physics runs `steps_per_action` steps. If a_hand > 0 the hand closes
-    /// and the success test of §V runs: the shoulder turns `check_rotation_deg` opposite to its
-    /// last move; the grasp succeeds if the glass-to-hand centre distance is then below
-    /// `success_distance`; otherwise the hand opens and the shoulder turns back.
+    /// and the success test of §V runs: the shoulder turns `check_rotation_deg` (the scene's
+    /// `check_direction`: back towards the start, or opposite to its last move); the grasp
+    /// succeeds if the glass-to-hand centre distance is then below `success_distance` and,
+    /// under `success_test = "grip"`, fingers on both sides of the glass touched it on every
+    /// step of the check; otherwise the hand opens and the shoulder turns back.
     /// The episode does not reset here; [`crate::sim::VecEnv`] does that.
     pub fn step(&mut self, action: [f32; 2]) -> StepOutcome {
         let sc = self.scene.clone();
@@ -279,10 +286,18 @@ impl GraspWorld {
             };
             let check = (target - back * sc.task.check_rotation_deg.to_radians()).clamp(lo, hi);
             self.set_shoulder_target(check);
-            self.run(sc.physics.check_steps, Phase::Check);
-            if !self.glass_toppled()
-                && self.glass_centre().distance(self.hand_centre()) < sc.task.success_distance
-            {
+            let mut gripped = true;
+            for _ in 0..sc.physics.check_steps {
+                self.run(1, Phase::Check);
+                gripped &= self.gripping();
+            }
+            out.gripped = gripped;
+            let near = self.glass_centre().distance(self.hand_centre()) < sc.task.success_distance;
+            let held = match sc.task.success_test {
+                SuccessTest::Distance => true,
+                SuccessTest::Grip => gripped,
+            };
+            if !self.glass_toppled() && near && held {
                 out.success = true;
             } else if !self.glass_toppled() {
                 self.set_hand(false);
@@ -397,16 +412,22 @@ impl GraspWorld {
 
     /// Fingers touching the glass (an active contact between their colliders).
     pub fn finger_contacts(&self) -> u32 {
-        self.parts
-            .finger_colliders
-            .iter()
-            .filter(|&&f| {
-                self.phys
-                    .narrow_phase
-                    .contact_pair(f, self.parts.glass_collider)
-                    .is_some_and(|p| p.has_any_active_contact())
-            })
-            .count() as u32
+        (0..3).filter(|&i| self.finger_touches(i)).count() as u32
+    }
+
+    /// Finger `i` (0 the thumb, 1 and 2 the index fingers) has an active contact with the glass.
+    fn finger_touches(&self, i: usize) -> bool {
+        self.phys
+            .narrow_phase
+            .contact_pair(self.parts.finger_colliders[i], self.parts.glass_collider)
+            .is_some_and(|p| p.has_any_active_contact())
+    }
+
+    /// Fingers on both sides of the glass touch it: the thumb (inner side) and at least one
+    /// of the two index fingers (outer side), by rapier's active contact pairs. A palm that
+    /// pushes the glass, or one finger that drags it, is not a grip.
+    pub fn gripping(&self) -> bool {
+        self.finger_touches(0) && (self.finger_touches(1) || self.finger_touches(2))
     }
 
     /// What the scripted oracle may look at.

@@ -439,35 +439,42 @@ impl LocalModels {
     /// slot's own RNG. The loss is the paper's, averaged over the minibatch:
     /// L = (1/B) Σ_b (||M_n(φ_b, a_b) − φ'_b||² + (R_n(φ_b, a_b) − r_b)²).
     pub fn train(&mut self, slots: &[NodeId], steps: usize) {
-        let mut want = vec![false; self.slots()];
-        for &s in slots {
+        let work: Vec<(NodeId, usize)> = slots.iter().map(|&s| (s, steps)).collect();
+        self.train_each(&work);
+    }
+
+    /// [`Self::train`] with a step count per slot: `work` = (slot, steps) pairs (a slot listed
+    /// twice trains for the sum). Returns the steps taken (dead or empty slots take none).
+    pub fn train_each(&mut self, work: &[(NodeId, usize)]) -> u64 {
+        let mut want = vec![0usize; self.slots()];
+        for &(s, steps) in work {
             if self.is_alive(s) && !self.nodes[s as usize].buffer.is_empty() {
-                want[s as usize] = true;
+                want[s as usize] += steps;
             }
         }
-        if steps == 0 {
-            return;
-        }
         for s in 0..want.len() as NodeId {
-            if want[s as usize] {
+            if want[s as usize] > 0 {
                 self.mark_dirty(s);
             }
         }
+        let total: u64 = want.iter().map(|&w| w as u64).sum();
         let (adam, mb) = (self.adam, self.minibatch);
         // Disjoint rows of the touched slots, then one rayon task per slot.
-        let mut work: Vec<_> = self
+        let mut tasks: Vec<_> = self
             .params
             .chunks_exact_mut(STRIDE)
             .zip(self.adam_m.chunks_exact_mut(STRIDE))
             .zip(self.adam_v.chunks_exact_mut(STRIDE))
             .zip(self.nodes.iter_mut())
             .zip(&want)
-            .filter(|(_, &w)| w)
-            .map(|(rows, _)| rows)
+            .filter(|(_, &w)| w > 0)
+            .map(|(rows, &w)| (rows, w))
             .collect();
-        work.par_iter_mut()
+        tasks
+            .par_iter_mut()
             .with_max_len(1)
-            .for_each(|(((p, m), v), node)| {
+            .for_each(|((((p, m), v), node), steps)| {
+                let steps = *steps;
                 let p: &mut [f32; STRIDE] = (&mut **p).try_into().expect("a row of STRIDE");
                 let mut grad = [0.0f32; STRIDE];
                 let mut batch = Vec::with_capacity(mb);
@@ -482,6 +489,7 @@ impl LocalModels {
                     adam_step(&adam, node.adam_t, p, m, v, &grad);
                 }
             });
+        total
     }
 }
 

@@ -107,6 +107,16 @@ pub enum ImaginationScale {
     LifeMax,
 }
 
+/// What [`WorldModelConfig::train_steps`] counts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelSteps {
+    /// `train_steps` per real transition that reached the node (§V).
+    PerTransition,
+    /// `train_steps` per node touched in a lockstep (sessions 1-9).
+    PerNode,
+}
+
 /// How a new ITM node's local model starts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -158,8 +168,14 @@ pub struct WorldModelConfig {
     pub adam_beta2: f32,
     /// Adam ε in m̂ / (√v̂ + ε) (Keras's default 1e-7, as the author's code used Keras).
     pub adam_epsilon: f32,
-    /// Optimisation steps on M_n and R_n per timestep, per touched node (§V: 10).
+    /// Optimisation steps on M_n and R_n per timestep (§V: 10), counted as `model_steps` says.
     pub train_steps: usize,
+    /// What `train_steps` is per. `per-transition` (default, §V: "10 steps per timestep" of
+    /// the one robot): each real transition that reached node n gives n `train_steps` steps,
+    /// so 8 environments in one node give it 80 and the steps per transition do not depend on
+    /// N. `per-node` (sessions 1-9): `train_steps` per node touched in a lockstep, however many
+    /// transitions reached it, so a node shared by N environments trained N times less.
+    pub model_steps: ModelSteps,
     /// Minibatch of each local-model step, drawn uniformly from the node's recent transitions
     /// (not in the paper: 16).
     pub minibatch: usize,
@@ -215,6 +231,7 @@ impl Default for WorldModelConfig {
             adam_beta2: 0.999,
             adam_epsilon: 1e-7,
             train_steps: 10,
+            model_steps: ModelSteps::PerTransition,
             minibatch: 16,
             buffer_size: 128,
             d_max: 7,
@@ -345,6 +362,8 @@ pub struct StepReport {
     pub created: usize,
     /// Nodes removed in this step (their local models and buffers went with them).
     pub removed: Vec<NodeId>,
+    /// Optimisation steps on the local models in this step (over all nodes).
+    pub model_steps: u64,
 }
 
 /// The ITM and its local models, updated once per environment step for all environments.
@@ -608,10 +627,18 @@ impl WorldModel {
             touched.push(node);
         }
 
-        // 5. Train every touched node.
-        touched.sort_unstable();
-        touched.dedup();
-        self.models.train(&touched, self.cfg.train_steps);
+        // 5. Train every touched node: `train_steps` per transition that reached it (§V), or
+        //    per node however many reached it (`model_steps = "per-node"`).
+        let steps = self.cfg.train_steps;
+        let work: Vec<(NodeId, usize)> = match self.cfg.model_steps {
+            ModelSteps::PerTransition => touched.iter().map(|&n| (n, steps)).collect(),
+            ModelSteps::PerNode => {
+                touched.sort_unstable();
+                touched.dedup();
+                touched.iter().map(|&n| (n, steps)).collect()
+            }
+        };
+        rep.model_steps = self.models.train_each(&work);
         rep.nodes = nodes;
         Ok(rep)
     }
