@@ -244,30 +244,75 @@ pub fn learner(
 }
 
 /// End-to-end environment steps/s of Algorithm 2 (`lagrasp train`'s loop) at the configured
-/// update ratios, measured after a warm-up that fills the buffers past `learning_starts`.
+/// update ratios in a steady state: after a fill that brings B_pixel to its capacity and the
+/// ITM to ≥ 100 nodes (at 8 environments and the default 60K, ~7.5K locksteps), with the time
+/// per lockstep of each stage (`Trainer::stages`).
 pub fn train(
     scene: &SceneSpec,
     device: &crate::gpu::ComputeDevice,
     cfg: crate::config::TrainConfig,
     seconds: f64,
 ) -> anyhow::Result<serde_json::Value> {
-    let mut t = crate::train::Trainer::new(cfg.clone(), scene, device)?;
-    while t.env_steps < cfg.learning_starts as u64 + cfg.envs as u64 {
+    // Fill: uniform random actions, no network update and no imagination, until B_pixel is
+    // full and the ITM has at least 100 nodes (the world model trains as always), so the
+    // measurement sees the buffers, the map and the local models of a run in progress, not
+    // those of its first seconds.
+    let fill_cfg = crate::config::TrainConfig {
+        ae_updates_per_transition: 0.0,
+        latent_updates_per_transition: 0.0,
+        random_steps: u64::MAX,
+        imagination_starts: u64::MAX,
+        ..cfg.clone()
+    };
+    let mut t = crate::train::Trainer::new(fill_cfg, scene, device)?;
+    let t_fill = Instant::now();
+    while t.pixel_len() < cfg.pixel_buffer || t.world_model.nodes() < 100 {
         t.step()?;
     }
+    let fill_s = t_fill.elapsed().as_secs_f64();
+    let fill_steps = t.env_steps;
+    // Measure at the run's own ratios, acting with the actor, imagining as configured.
+    t.cfg.ae_updates_per_transition = cfg.ae_updates_per_transition;
+    t.cfg.latent_updates_per_transition = cfg.latent_updates_per_transition;
+    t.cfg.random_steps = 0;
+    t.cfg.imagination_starts = 0;
+    for _ in 0..2 {
+        t.step()?;
+    }
+    t.stages = Default::default();
     let (s0, t0) = (t.env_steps, Instant::now());
     while t0.elapsed().as_secs_f64() < seconds || t.env_steps == s0 {
         t.step()?;
     }
     let secs = t0.elapsed().as_secs_f64();
+    let st = t.stages;
+    let per_step = |x: f64| 1e3 * x / ((t.env_steps - s0) as f64 / cfg.envs as f64);
     Ok(json!({
         "name": "train",
         "envs": cfg.envs,
-        "threads": cfg.threads,
+        // `threads` limits the VecEnv's pool (physics and CPU rendering) only; the learner and
+        // the local models run on rayon's global pool, every core.
+        "vecenv_threads": cfg.threads,
+        "learner_threads": rayon::current_num_threads(),
         "variant": cfg.variant,
         "device": device.describe(),
         "ae_updates_per_transition": cfg.ae_updates_per_transition,
         "latent_updates_per_transition": cfg.latent_updates_per_transition,
+        "fill_env_steps": fill_steps,
+        "fill_s": fill_s,
+        "b_pixel": t.pixel_len(),
+        "b_latent": t.latent_len(),
+        "itm_nodes": t.world_model.nodes(),
         "per_s": (t.env_steps - s0) as f64 / secs,
+        // Milliseconds per lockstep of all N environments, by stage.
+        "ms_per_lockstep": {
+            "physics": per_step(st.physics),
+            "render": per_step(st.render),
+            "encode": per_step(st.encode),
+            "world_model": per_step(st.world_model),
+            "replay": per_step(st.replay),
+            "imagination": per_step(st.imagination),
+            "learner": per_step(st.learner),
+        },
     }))
 }

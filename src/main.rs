@@ -167,6 +167,11 @@ enum Cmd {
         /// smoothing.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Episodes of each run's held-out evaluation (its final mean action on glass
+        /// placements no training or greedy episode used; kept in the run's held_out.json);
+        /// 0: none.
+        #[arg(long, default_value_t = lagrasp::report::HELD_OUT_EPISODES)]
+        held_out: usize,
     },
     /// Train Deep ICAC (+ imagination) from pixels: Algorithm 2 over N environments.
     Train {
@@ -340,9 +345,13 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Cmd::Report { dirs, out } => {
+        Cmd::Report {
+            dirs,
+            out,
+            held_out,
+        } => {
             let out = out.unwrap_or_else(|| dirs[0].clone());
-            let s = lagrasp::report::report(&dirs, &out)?;
+            let s = lagrasp::report::report(&dirs, &out, held_out)?;
             print!("{}", s.table);
             eprintln!(
                 "{} finished runs; wrote {}/table1.md, fig4.png, fig5.png",

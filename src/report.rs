@@ -48,6 +48,65 @@ pub struct Run {
     pub end: Option<LearnerEnd>,
     /// Its greedy evaluations in order (`eval.csv`; empty when it logged none).
     pub greedy: Vec<Greedy>,
+    /// Its final mean action on held-out glass placements (`held_out.json`), when evaluated.
+    pub held_out: Option<HeldOut>,
+}
+
+/// The held-out evaluation: master seed of its worlds, which no training run (seeds 1..K) and
+/// no greedy evaluation ([`crate::train::EVAL_SEED`]) uses, so its glass placements are ones no
+/// episode of any run saw.
+pub const HELD_OUT_SEED: u64 = 0x686F_6C64_6F75_7431;
+/// Episodes of the held-out evaluation of `reproduce`'s report (issue 18: 200 placements).
+pub const HELD_OUT_EPISODES: usize = 200;
+/// Where a run keeps its held-out evaluation.
+pub const HELD_OUT_FILE: &str = "held_out.json";
+
+/// A run's final mean action (its `policy.bin`, no noise, no learning) on `episodes` episodes
+/// of worlds seeded by [`HELD_OUT_SEED`], on the run's own `scene.toml`.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HeldOut {
+    pub seed: u64,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub topple_rate: f64,
+    pub mean_return: f64,
+}
+
+/// The held-out evaluation of the finished run in `dir`: read from its `held_out.json` when
+/// that has `episodes` episodes of [`HELD_OUT_SEED`], else run on the CPU and saved there.
+/// `None` when `episodes` is 0 or the run has no `policy.bin` or `scene.toml`.
+pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
+    let file = dir.join(HELD_OUT_FILE);
+    if let Ok(text) = std::fs::read_to_string(&file) {
+        let h: HeldOut =
+            serde_json::from_str(&text).with_context(|| format!("invalid {}", file.display()))?;
+        if h.seed == HELD_OUT_SEED && h.episodes == episodes {
+            return Ok(Some(h));
+        }
+    }
+    let scene_file = dir.join(crate::train::SCENE_FILE);
+    if episodes == 0 || !dir.join(crate::train::POLICY_FILE).exists() || !scene_file.exists() {
+        return Ok(None);
+    }
+    let scene = crate::scene::SceneSpec::load(&scene_file)?;
+    let device = crate::gpu::ComputeDevice::Cpu;
+    let learner = crate::train::load_policy(dir, &device)?;
+    let mut policy = crate::eval::EvalPolicy::Learned {
+        learner: Box::new(learner),
+        renderer: Box::new(crate::render::Renderer::new(&device, &scene)?),
+        frames: Vec::new(),
+    };
+    let rec = crate::eval::run_episodes(&scene, &mut policy, episodes, 8, HELD_OUT_SEED, 0)?;
+    let e = crate::eval::EvalSummary::from_records(&rec);
+    let h = HeldOut {
+        seed: HELD_OUT_SEED,
+        episodes,
+        success_rate: e.success_rate,
+        topple_rate: e.topple_rate,
+        mean_return: e.mean_return,
+    };
+    crate::checkpoint::write_atomic(&file, serde_json::to_string_pretty(&h)?.as_bytes())?;
+    Ok(Some(h))
 }
 
 /// The last `losses.csv` row's signs of a learner that went blind or diverged.
@@ -79,8 +138,9 @@ pub struct Episode {
 }
 
 /// Reads the finished runs under each of `dirs` (the folders themselves, their `runs/`
-/// subfolder, or their direct subfolders).
-pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
+/// subfolder, or their direct subfolders), each with its [`held_out`] evaluation of
+/// `held_out_episodes` episodes (0: none).
+pub fn load_runs(dirs: &[PathBuf], held_out_episodes: usize) -> Result<Vec<Run>> {
     let mut candidates = Vec::new();
     for d in dirs {
         anyhow::ensure!(d.is_dir(), "{} is not a directory", d.display());
@@ -114,6 +174,7 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
         );
         let end = read_learner_end(&dir.join("losses.csv"));
         let greedy = read_greedy(&dir.join("eval.csv"))?;
+        let held_out = held_out(&dir, held_out_episodes)?;
         runs.push(Run {
             dir,
             cfg,
@@ -121,6 +182,7 @@ pub fn load_runs(dirs: &[PathBuf]) -> Result<Vec<Run>> {
             episodes,
             end,
             greedy,
+            held_out,
         });
     }
     // One run per (variant, D_max, seed), and one episode count per (variant, D_max): folders
@@ -296,6 +358,7 @@ pub fn scores(runs: &[&Run], window: usize) -> Scores {
 pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
     let g = group(runs);
     let mut cols = Vec::new();
+    let mut members: Vec<(ImaginationKind, Vec<&Run>)> = Vec::new();
     for (kind, p_speed, p_conv) in PAPER_TABLE1 {
         let key = (
             kind.name().to_string(),
@@ -315,6 +378,7 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
             p_speed,
             p_conv,
         ));
+        members.push((kind, g.get(&key).cloned().unwrap_or_default()));
     }
     let fmt = |s: &Option<Scores>, f: fn(&Scores) -> (f64, f64)| match s {
         Some(s) => {
@@ -379,7 +443,101 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
         "\nD_max = {d_max} for static and LA. Ours: mean ± sample std over seeds of each seed's \
          figure. Paper: Table I (10K episodes, 5 seeds).\n"
     ));
+    t.push_str(&comparisons(&members, window));
     t
+}
+
+/// Per-seed learning speed and convergence of a group, by seed, over its first `episodes`.
+fn per_seed(runs: &[&Run], episodes: usize, window: usize) -> BTreeMap<u64, (f64, f64)> {
+    let w = window.min(episodes).max(1);
+    runs.iter()
+        .filter(|r| r.returns.len() >= episodes)
+        .map(|r| {
+            let speed = mean_std(&r.returns[..episodes]).0;
+            let conv = mean_std(&r.returns[episodes.saturating_sub(w)..episodes]).0;
+            (r.cfg.seed, (speed, conv))
+        })
+        .collect()
+}
+
+/// LA against Deep ICAC and against static: the paired t over the seeds both ran (each seed's
+/// difference), and Welch's t over all their seeds, for learning speed and convergence. A
+/// markdown section; "—" where a t is undefined (fewer than 2 seeds, or no spread).
+fn comparisons(members: &[(ImaginationKind, Vec<&Run>)], window: usize) -> String {
+    let find = |k: ImaginationKind| members.iter().find(|m| m.0 == k).map(|m| &m.1);
+    let (Some(la), Some(none), Some(st)) = (
+        find(ImaginationKind::La),
+        find(ImaginationKind::None),
+        find(ImaginationKind::Static),
+    ) else {
+        return String::new();
+    };
+    let fmt = |t: Option<f64>| t.map_or("—".to_string(), |t| format!("{t:.2}"));
+    let mut out = String::from(
+        "\n| LA against | learning speed: paired t (seeds), Welch t | convergence: paired t, \
+         Welch t |\n|---|---|---|\n",
+    );
+    for (name, other) in [("Deep ICAC", none), ("static", st)] {
+        let episodes = la
+            .iter()
+            .chain(other.iter())
+            .map(|r| r.returns.len())
+            .min()
+            .unwrap_or(0);
+        if episodes == 0 {
+            continue;
+        }
+        let a = per_seed(la, episodes, window);
+        let b = per_seed(other, episodes, window);
+        let pairs: Vec<((f64, f64), (f64, f64))> = a
+            .iter()
+            .filter_map(|(seed, x)| b.get(seed).map(|y| (*x, *y)))
+            .collect();
+        let col = |f: fn(&(f64, f64)) -> f64| {
+            let pa: Vec<f64> = pairs.iter().map(|p| f(&p.0)).collect();
+            let pb: Vec<f64> = pairs.iter().map(|p| f(&p.1)).collect();
+            let wa: Vec<f64> = a.values().map(f).collect();
+            let wb: Vec<f64> = b.values().map(f).collect();
+            format!(
+                "{} ({}), {}",
+                fmt(paired_t(&pa, &pb)),
+                pairs.len(),
+                fmt(welch_t(&wa, &wb))
+            )
+        };
+        out.push_str(&format!(
+            "| {name} | {} | {} |\n",
+            col(|x| x.0),
+            col(|x| x.1)
+        ));
+    }
+    out.push_str(&format!(
+        "\nt > 0: LA ahead. Each seed's figures over the episodes both groups' runs cover \
+         (convergence: the last {window} of them); paired over the seeds both ran.\n"
+    ));
+    out
+}
+
+/// The paired t of a − b: mean difference over its standard error (`None` with fewer than 2
+/// pairs or no spread).
+pub fn paired_t(a: &[f64], b: &[f64]) -> Option<f64> {
+    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+    if d.len() < 2 {
+        return None;
+    }
+    let (m, sd) = mean_std(&d);
+    (sd > 0.0).then(|| m / (sd / (d.len() as f64).sqrt()))
+}
+
+/// Welch's t of a against b: (mean a − mean b) / sqrt(s_a²/n_a + s_b²/n_b) (`None` with fewer
+/// than 2 values on a side or no spread).
+pub fn welch_t(a: &[f64], b: &[f64]) -> Option<f64> {
+    if a.len() < 2 || b.len() < 2 {
+        return None;
+    }
+    let ((ma, sa), (mb, sb)) = (mean_std(a), mean_std(b));
+    let se = (sa * sa / a.len() as f64 + sb * sb / b.len() as f64).sqrt();
+    (se > 0.0).then(|| (ma - mb) / se)
 }
 
 /// One row per run, sorted by (variant, D_max, seed): its learning speed and convergence (the
@@ -387,14 +545,16 @@ pub fn table1(runs: &[Run], d_max: usize, window: usize) -> String {
 /// the mean episode length, r_int per real step, imagined transitions per real step, the mean
 /// depth of the imagined rollouts and the share of them that reached D_max, the ITM's nodes at
 /// the end, the learner's [`LearnerEnd`] (live φ units of 16), and the mean action's success
-/// and return in its last greedy evaluation (— when not logged).
+/// and return in its last greedy evaluation (— when not logged), and on the held-out placements
+/// ([`held_out`]; — when not evaluated).
 pub fn runs_table(runs: &[Run], window: usize) -> String {
     let mut t = format!(
         "| run | learning speed | convergence | last {window}: success | topple | steps per \
          episode | r_int per step | imagined per step | rollout depth: mean, reaching D_max | \
          ITM nodes at the end | live φ units at the end | φ spread (latent_cv) at the end | \
-         latent critic loss at the end | mean action at the end: success (return) |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+         latent critic loss at the end | mean action at the end: success (return) | \
+         held-out: success (return) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
         for r in group {
@@ -421,8 +581,11 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
             let greedy = r.greedy.last().map_or("—".into(), |g| {
                 format!("{:.0}% ({:+.2})", 100.0 * g.success_rate, g.mean_return)
             });
+            let held = r.held_out.map_or("—".into(), |h| {
+                format!("{:.0}% ({:+.2})", 100.0 * h.success_rate, h.mean_return)
+            });
             t.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {depth} | {} | {live} | {cv} | {lc} | {greedy} |\n",
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {depth} | {} | {live} | {cv} | {lc} | {greedy} | {held} |\n",
                 r.dir.file_name().map_or_else(
                     || r.dir.display().to_string(),
                     |f| f.to_string_lossy().into_owned()
@@ -531,8 +694,9 @@ pub const GREEDY_FIGURE: &str = "fig4-greedy.png";
 /// under `dirs`, and [`GREEDY_FIGURE`] when the runs logged greedy evaluations.
 /// The D_max of Table I, the smoothing and the convergence window come from the first
 /// `preset.toml` found in `out`, then in `dirs` (what `reproduce` saved), else from the paper
-/// preset (said on stderr).
-pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
+/// preset (said on stderr). Each run gets a [`held_out`] evaluation of `held_out_episodes`
+/// episodes (0: none), computed once and kept in its folder.
+pub fn report(dirs: &[PathBuf], out: &Path, held_out_episodes: usize) -> Result<ReportSummary> {
     let found = std::iter::once(out)
         .chain(dirs.iter().map(PathBuf::as_path))
         .map(|d| d.join("preset.toml"))
@@ -550,7 +714,7 @@ pub fn report(dirs: &[PathBuf], out: &Path) -> Result<ReportSummary> {
             Preset::paper()
         }
     };
-    let runs = load_runs(dirs)?;
+    let runs = load_runs(dirs, held_out_episodes)?;
     anyhow::ensure!(
         !runs.is_empty(),
         "no finished runs (folders with {DONE_FILE}) under {}",
@@ -632,6 +796,17 @@ mod tests {
     use super::*;
 
     #[test]
+    fn paired_and_welch_t_by_hand() {
+        // Differences 1, 2, 2: mean 5/3, sd 1/√3, t = (5/3) / (1/3) = 5.
+        let (a, b) = ([1.0, 2.0, 3.0], [0.0, 0.0, 1.0]);
+        assert!((paired_t(&a, &b).unwrap() - 5.0).abs() < 1e-12);
+        // Means 2 and 1/3, variances 1 and 1/3: se = √(1/3 + 1/9) = 2/3, t = 2.5.
+        assert!((welch_t(&a, &b).unwrap() - 2.5).abs() < 1e-12);
+        assert_eq!(paired_t(&[1.0], &[0.0]), None);
+        assert_eq!(welch_t(&[1.0, 1.0], &[1.0, 1.0]), None);
+    }
+
+    #[test]
     fn moving_average_and_mean_std() {
         assert_eq!(
             moving_average(&[1.0, 2.0, 3.0, 4.0], 2),
@@ -682,6 +857,13 @@ mod tests {
                     mean_return: 3.5,
                 },
             ],
+            held_out: Some(HeldOut {
+                seed: HELD_OUT_SEED,
+                episodes: 200,
+                success_rate: 0.4,
+                topple_rate: 0.1,
+                mean_return: 2.25,
+            }),
         };
         // `run` in `dir`, with every episode's rollout counts set to `rollouts`.
         let with_rollouts = |dir: &str, rollouts: Option<(f64, f64)>| Run {
@@ -697,6 +879,7 @@ mod tests {
         let unlogged = Run {
             end: None,
             greedy: Vec::new(),
+            held_out: None,
             ..with_rollouts("runs/la-d7-s2", None)
         };
         let idle = with_rollouts("runs/la-d7-s3", Some((0.0, 0.0)));
@@ -706,9 +889,9 @@ mod tests {
         assert_eq!(
             rows,
             [
-                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) |",
-                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | — | 3 | — | — | — | — |",
-                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) |",
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25) |",
+                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | — | 3 | — | — | — | — | — |",
+                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25) |",
             ]
         );
     }
@@ -748,6 +931,7 @@ mod tests {
             episodes: vec![Episode::default(); 4],
             end: None,
             greedy,
+            held_out: None,
         };
         let (a, b) = (run(1, g.clone()), run(2, vec![g[0]]));
         let s = scores(&[&a, &b], 2);

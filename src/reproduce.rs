@@ -383,7 +383,12 @@ pub fn reproduce(
     if let Some(e) = first_error.into_inner().unwrap_or(None) {
         return Err(e);
     }
-    crate::report::report(&[out.to_path_buf()], out)?;
+    // The held-out evaluation (issue 18): 200 placements, a few for the plumbing preset.
+    let held_out = match preset.name {
+        PresetName::Smoke => 4,
+        _ => crate::report::HELD_OUT_EPISODES,
+    };
+    crate::report::report(&[out.to_path_buf()], out, held_out)?;
     let mut s = summary.into_inner().unwrap_or_default();
     s.wall_s = t0.elapsed().as_secs_f64();
     Ok(s)

@@ -179,6 +179,26 @@ pub fn latent_health(phi: &[Latent]) -> (f32, f32, f32) {
     (live as f32 / LATENT as f32, spread / LATENT as f32, cv)
 }
 
+/// Wall time of [`Trainer::step`]'s stages since the trainer was built or resumed (seconds;
+/// not checkpointed): where a step goes (`lagrasp bench train`).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct StageTimes {
+    /// VecEnv.step: rapier, over the VecEnv's threads.
+    pub physics: f64,
+    /// The frames s_{t+1} (and the final frames of episodes that ended).
+    pub render: f64,
+    /// φ_t, φ_{t+1} and the actor's mean action on the real step.
+    pub encode: f64,
+    /// WorldModel::observe: ITM, local-model errors, LP, r_int, local-model training.
+    pub world_model: f64,
+    /// Storing the real transitions in B_pixel and B_latent.
+    pub replay: f64,
+    /// Imagined rollouts, actor calls included, and storing them in B_latent.
+    pub imagination: f64,
+    /// Pixel and latent updates and target updates.
+    pub learner: f64,
+}
+
 /// All the state of a training run.
 pub struct Trainer {
     pub cfg: TrainConfig,
@@ -215,6 +235,8 @@ pub struct Trainer {
     pub eval_rows: u64,
     /// The multiple of `eval_every` at which the latest greedy evaluation ran (0: none yet).
     pub eval_mark: u64,
+    /// Where the steps' time went (not checkpointed).
+    pub stages: StageTimes,
 }
 
 /// The checkpoint file of a run directory.
@@ -346,6 +368,7 @@ impl Trainer {
             losses_rows: 0,
             eval_rows: 0,
             eval_mark: 0,
+            stages: StageTimes::default(),
             cfg,
         })
     }
@@ -444,6 +467,7 @@ impl Trainer {
             losses_rows: st.losses_rows,
             eval_rows: st.eval_rows,
             eval_mark: st.eval_mark,
+            stages: StageTimes::default(),
             cfg,
         })
     }
@@ -481,6 +505,12 @@ impl Trainer {
     /// that ended in it.
     pub fn step(&mut self) -> Result<Vec<EpisodeRow>> {
         let n = self.cfg.envs;
+        let mut clock = Instant::now();
+        let mut lap = |stage: &mut f64| {
+            let now = Instant::now();
+            *stage += (now - clock).as_secs_f64();
+            clock = now;
+        };
         // 1. φ_t = f(s_t).
         let phi = self.learner.encode(&self.frames)?;
         let (live, spread, cv) = latent_health(&phi);
@@ -502,9 +532,11 @@ impl Trainer {
                 .collect()
         };
 
+        lap(&mut self.stages.encode);
         // 3. Physics; s_{t+1} is the new frame, or the final frame of an episode that ended.
         let mut outs: Vec<StepOutcome> = Vec::with_capacity(n);
         self.env.step(&actions, &mut outs);
+        lap(&mut self.stages.physics);
         let mut next_frames = Vec::new();
         self.env.render(&mut self.renderer, &mut next_frames)?;
         // s_{t+1} is `next_frames` unless an episode ended: then a copy with its final frame.
@@ -521,8 +553,10 @@ impl Trainer {
             }
         }
 
+        lap(&mut self.stages.render);
         // 4. φ_{t+1}; the world model's update and r_int (Eq. 6-8).
         let phi_next = self.learner.encode(&s_next)?;
+        lap(&mut self.stages.encode);
         let r_ext: Vec<f32> = outs.iter().map(|o| o.reward).collect();
         let terminal: Vec<bool> = outs.iter().map(|o| o.terminal).collect();
         let report = self.world_model.observe(&StepInputs {
@@ -533,6 +567,7 @@ impl Trainer {
             terminal: &terminal,
         })?;
         self.losses.model_steps += report.model_steps;
+        lap(&mut self.stages.world_model);
 
         // 5. Store the real transitions, r = r_ext + w·r_int.
         for e in 0..n {
@@ -559,6 +594,7 @@ impl Trainer {
             self.running[e].int_return += report.r_int[e];
         }
 
+        lap(&mut self.stages.replay);
         // 6. Imagination from (n_t, φ_t) of every environment (Algorithm 1), once
         //    `imagination_starts` environment steps have passed.
         let mut imagined: Vec<ImaginedTransition> = Vec::new();
@@ -599,6 +635,7 @@ impl Trainer {
             });
         }
 
+        lap(&mut self.stages.imagination);
         // 7. Network updates at the configured ratios per real transition (Algorithm 2 lines
         //    18-19), once a buffer holds `learning_starts` transitions; nothing accrues before.
         //    Then line 20: one target update per real transition.
@@ -623,6 +660,7 @@ impl Trainer {
             }
             self.losses.target_updates += n as u64;
         }
+        lap(&mut self.stages.learner);
         self.env_steps += n as u64;
 
         // 8. Finished episodes.
@@ -731,6 +769,16 @@ impl Trainer {
             self.learner.update_target();
             self.losses.target_updates += 1;
         }
+    }
+
+    /// Transitions in B_pixel.
+    pub fn pixel_len(&self) -> usize {
+        self.b_pixel.len()
+    }
+
+    /// Transitions in B_latent (real and imagined).
+    pub fn latent_len(&self) -> usize {
+        self.b_latent.len()
     }
 
     /// Seconds of training so far (over every process of a resumed run).

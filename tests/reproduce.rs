@@ -82,7 +82,18 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
         assert_eq!(m.lines().count(), 1 + 4, "{run}: 4 episodes");
         let e = std::fs::read_to_string(dir.join("runs").join(run).join("eval.csv")).unwrap();
         assert!(e.lines().count() >= 2, "{run}: no greedy evaluation\n{e}");
+        // The held-out evaluation of the final mean action (4 episodes in the smoke preset).
+        let h = std::fs::read_to_string(dir.join("runs").join(run).join("held_out.json")).unwrap();
+        let h: serde_json::Value = serde_json::from_str(&h).unwrap();
+        assert_eq!(h["episodes"], 4, "{h}");
+        assert_eq!(h["seed"], lagrasp::report::HELD_OUT_SEED, "{h}");
     }
+    assert!(per_run.contains("held-out: success"), "{per_run}");
+    // LA against Deep ICAC and static, paired over the 2 seeds.
+    assert!(
+        table.contains("| LA against |") && table.contains("| Deep ICAC | "),
+        "{table}"
+    );
 
     // Again: nothing is redone. With one run's done-marker gone it resumes that run only (from
     // its last checkpoint, which here is at its end; resuming mid-run is tests/train.rs's).
@@ -121,7 +132,14 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     // `report` elsewhere rebuilds the same table (reading the preset saved in the runs' folder).
     let other = dir.join("report");
     std::fs::create_dir_all(&other).unwrap();
-    let printed = lagrasp(&["report", d, "--out", other.to_str().unwrap()]);
+    let printed = lagrasp(&[
+        "report",
+        d,
+        "--out",
+        other.to_str().unwrap(),
+        "--held-out",
+        "4",
+    ]);
     assert_eq!(
         std::fs::read_to_string(other.join("table1.md")).unwrap(),
         table
