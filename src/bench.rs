@@ -244,38 +244,52 @@ pub fn learner(
 }
 
 /// End-to-end environment steps/s of Algorithm 2 (`lagrasp train`'s loop) at the configured
-/// update ratios in a steady state: after a fill that brings B_pixel to its capacity and the
-/// ITM to ≥ 100 nodes (at 8 environments and the default 60K, ~7.5K locksteps), with the time
-/// per lockstep of each stage (`Trainer::stages`).
+/// update ratios in a steady state, with the time per lockstep of each stage
+/// (`Trainer::stages`): from the checkpoint of the run in `from`, or after a fill that brings
+/// B_pixel to its capacity (at 8 environments and the default 60K, 7.5K locksteps).
 pub fn train(
     scene: &SceneSpec,
     device: &crate::gpu::ComputeDevice,
     cfg: crate::config::TrainConfig,
     seconds: f64,
+    from: Option<&std::path::Path>,
 ) -> anyhow::Result<serde_json::Value> {
-    // Fill: uniform random actions, no network update and no imagination, until B_pixel is
-    // full and the ITM has at least 100 nodes (the world model trains as always), so the
-    // measurement sees the buffers, the map and the local models of a run in progress, not
-    // those of its first seconds.
-    let fill_cfg = crate::config::TrainConfig {
-        ae_updates_per_transition: 0.0,
-        latent_updates_per_transition: 0.0,
-        random_steps: u64::MAX,
-        imagination_starts: u64::MAX,
-        ..cfg.clone()
-    };
-    let mut t = crate::train::Trainer::new(fill_cfg, scene, device)?;
     let t_fill = Instant::now();
-    while t.pixel_len() < cfg.pixel_buffer || t.world_model.nodes() < 100 {
-        t.step()?;
-    }
+    let mut t = match from {
+        // A run's own state: its buffers, map, local models and networks as its checkpoint
+        // left them, on its own scene and config.
+        Some(dir) => {
+            let scene = SceneSpec::load(&dir.join(crate::train::SCENE_FILE))?;
+            let ckpt = dir.join(crate::train::CHECKPOINT_FILE);
+            crate::train::Trainer::resume(&ckpt, &scene, device, None)?
+        }
+        // Fill: uniform random actions, no network update and no imagination, until B_pixel
+        // is full (the world model trains as always), so the measurement sees full buffers,
+        // not those of a run's first seconds. The encoder does not train in the fill, so the
+        // ITM stays small; `--from` measures a real run's map.
+        None => {
+            let fill_cfg = crate::config::TrainConfig {
+                ae_updates_per_transition: 0.0,
+                latent_updates_per_transition: 0.0,
+                random_steps: u64::MAX,
+                imagination_starts: u64::MAX,
+                ..cfg.clone()
+            };
+            let mut t = crate::train::Trainer::new(fill_cfg, scene, device)?;
+            while t.pixel_len() < cfg.pixel_buffer {
+                t.step()?;
+            }
+            // Measure at the run's own ratios, acting with the actor, imagining as configured.
+            t.cfg.ae_updates_per_transition = cfg.ae_updates_per_transition;
+            t.cfg.latent_updates_per_transition = cfg.latent_updates_per_transition;
+            t.cfg.random_steps = 0;
+            t.cfg.imagination_starts = 0;
+            t
+        }
+    };
     let fill_s = t_fill.elapsed().as_secs_f64();
     let fill_steps = t.env_steps;
-    // Measure at the run's own ratios, acting with the actor, imagining as configured.
-    t.cfg.ae_updates_per_transition = cfg.ae_updates_per_transition;
-    t.cfg.latent_updates_per_transition = cfg.latent_updates_per_transition;
-    t.cfg.random_steps = 0;
-    t.cfg.imagination_starts = 0;
+    let cfg = t.cfg.clone();
     for _ in 0..2 {
         t.step()?;
     }
@@ -298,8 +312,9 @@ pub fn train(
         "device": device.describe(),
         "ae_updates_per_transition": cfg.ae_updates_per_transition,
         "latent_updates_per_transition": cfg.latent_updates_per_transition,
-        "fill_env_steps": fill_steps,
-        "fill_s": fill_s,
+        "from": from.map(|d| d.display().to_string()),
+        "start_env_steps": fill_steps,
+        "start_s": fill_s,
         "b_pixel": t.pixel_len(),
         "b_latent": t.latent_len(),
         "itm_nodes": t.world_model.nodes(),

@@ -231,6 +231,10 @@ enum Cmd {
         /// Queries per batched evaluation (`local-models`).
         #[arg(long, default_value_t = 4096)]
         batch: usize,
+        /// `train`: measure from the checkpoint of the run in DIR (its buffers, ITM, local
+        /// models and networks, on its scene.toml and config) instead of after a fill.
+        #[arg(long)]
+        from: Option<PathBuf>,
         /// `physics`: how worlds are shared among threads (`stealing` or `pinned`).
         #[arg(long, default_value = "stealing")]
         schedule: ScheduleArg,
@@ -578,6 +582,7 @@ fn main() -> Result<()> {
             json,
             nodes,
             batch,
+            from,
             schedule,
             device,
         } => {
@@ -633,7 +638,13 @@ fn main() -> Result<()> {
                             threads: t,
                             ..Default::default()
                         };
-                        vec![lagrasp::bench::train(&scene, &dev, cfg, seconds)]
+                        vec![lagrasp::bench::train(
+                            &scene,
+                            &dev,
+                            cfg,
+                            seconds,
+                            from.as_deref(),
+                        )]
                     }
                     BenchKind::RenderGpu => {
                         let ctx = lagrasp::gpu::GpuContext::shared(true)?;

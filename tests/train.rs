@@ -459,3 +459,34 @@ fn updates_follow_algorithm_2_per_real_transition() {
     );
     assert!(l["model_steps"] < 10 * l["env_steps"], "{l:?}");
 }
+
+#[test]
+fn bench_train_measures_a_full_buffer_or_a_runs_checkpoint_by_stage() {
+    let sc = SceneSpec::default_scene();
+    let cfg = TrainConfig {
+        pixel_buffer: 64,
+        ..small_config(13)
+    };
+    let check = |v: &serde_json::Value| {
+        assert!(v["per_s"].as_f64().unwrap() > 0.0, "{v}");
+        let stages = v["ms_per_lockstep"].as_object().unwrap();
+        assert_eq!(stages.len(), 7, "{v}");
+        assert!(stages.values().all(|x| x.as_f64().unwrap() >= 0.0), "{v}");
+        // Physics, rendering and encoding run in every lockstep.
+        for k in ["physics", "render", "encode"] {
+            assert!(stages[k].as_f64().unwrap() > 0.0, "{k}: {v}");
+        }
+    };
+    let filled = lagrasp::bench::train(&sc, &ComputeDevice::Cpu, cfg.clone(), 0.5, None).unwrap();
+    check(&filled);
+    assert_eq!(filled["b_pixel"], 64, "{filled}");
+    // From a short run's checkpoint: its own buffers and map.
+    let dir = std::env::temp_dir().join(format!("lagrasp-bench-from-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    lagrasp::train::run(cfg, &sc, &ComputeDevice::Cpu, &dir, &RunOptions::default()).unwrap();
+    let from =
+        lagrasp::bench::train(&sc, &ComputeDevice::Cpu, small_config(1), 0.5, Some(&dir)).unwrap();
+    check(&from);
+    assert!(from["start_env_steps"].as_u64().unwrap() > 0, "{from}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
