@@ -148,6 +148,37 @@ impl Default for TrainConfig {
     }
 }
 
+/// The most environments one run may step (a bound on what the config may ask for; the memory
+/// it would take is checked apart, by [`TrainConfig::memory`]).
+pub const MAX_ENVS: usize = 1 << 20;
+
+/// `v` in `[lo, hi]`, else an error naming `field`.
+fn int(field: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
+    ensure!(
+        (lo..=hi).contains(&v),
+        "field `{field}` = {v} is out of range: allowed [{lo}, {hi}]"
+    );
+    Ok(())
+}
+
+/// `v` finite and in `[lo, hi]`, else an error naming `field`.
+fn float(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    ensure!(
+        v.is_finite() && v >= lo && v <= hi,
+        "field `{field}` = {v} is out of range: allowed [{lo}, {hi}]"
+    );
+    Ok(())
+}
+
+/// `v` finite and in `(lo, hi]`, else an error naming `field`.
+fn float_open_lo(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    ensure!(
+        v.is_finite() && v > lo && v <= hi,
+        "field `{field}` = {v} is out of range: allowed ({lo}, {hi}]"
+    );
+    Ok(())
+}
+
 impl TrainConfig {
     /// The config as a run starting now fixes it: `beta_anneal_episodes = 0` becomes the run's
     /// `episodes`.
@@ -169,59 +200,106 @@ impl TrainConfig {
         Ok(cfg)
     }
 
-    /// Range checks, naming the field.
+    /// Range checks of every numeric field, naming the field (a NaN or an infinity is out of
+    /// every range). The bounds are what the code can run, generous for real use; the memory a
+    /// config would allocate is checked apart ([`TrainConfig::memory`]).
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.envs >= 1, "`envs` must be at least 1");
-        ensure!(self.episodes >= 1, "`episodes` must be at least 1");
-        ensure!(
-            self.exploration_sigma >= 0.0 && self.exploration_sigma.is_finite(),
-            "`exploration_sigma` must be finite and >= 0"
-        );
-        ensure!(self.batch >= 1, "`batch` must be at least 1");
-        ensure!(
-            self.pixel_buffer >= self.batch && self.latent_buffer >= self.batch,
-            "`pixel_buffer` and `latent_buffer` must hold at least one `batch`"
-        );
-        for (name, v) in [
-            ("ae_updates_per_transition", self.ae_updates_per_transition),
-            (
-                "latent_updates_per_transition",
-                self.latent_updates_per_transition,
-            ),
-        ] {
-            ensure!(
-                v >= 0.0 && v.is_finite(),
-                "`{name}` must be finite and >= 0"
-            );
+        int("envs", self.envs, 1, MAX_ENVS).with_context(|| {
+            format!(
+                "{} environments would need about {} for their worlds alone",
+                self.envs,
+                crate::memory::human(crate::memory::envs("", self.envs).total())
+            )
+        })?;
+        int("episodes", self.episodes, 1, 1_000_000_000)?;
+        float(
+            "exploration_sigma",
+            self.exploration_sigma as f64,
+            0.0,
+            10.0,
+        )?;
+        int("batch", self.batch, 1, 4096)?;
+        int("pixel_buffer", self.pixel_buffer, self.batch, usize::MAX)
+            .context("`pixel_buffer` must hold at least one `batch`")?;
+        int("latent_buffer", self.latent_buffer, self.batch, usize::MAX)
+            .context("`latent_buffer` must hold at least one `batch`")?;
+        float(
+            "ae_updates_per_transition",
+            self.ae_updates_per_transition,
+            0.0,
+            1000.0,
+        )?;
+        float(
+            "latent_updates_per_transition",
+            self.latent_updates_per_transition,
+            0.0,
+            1000.0,
+        )?;
+        int(
+            "learning_starts",
+            self.learning_starts,
+            0,
+            self.pixel_buffer.min(self.latent_buffer),
+        )
+        .context(
+            "updates would never start: `learning_starts` must be at most both buffers' capacity",
+        )?;
+        float(
+            "intrinsic_weight",
+            self.intrinsic_weight as f64,
+            0.0,
+            1000.0,
+        )?;
+        float(
+            "latent_bias_init",
+            self.latent_bias_init as f64,
+            -100.0,
+            100.0,
+        )?;
+        int("checkpoint_every", self.checkpoint_every, 1, usize::MAX)?;
+        if self.eval_every > 0 {
+            int("eval_episodes", self.eval_episodes, 1, 1_000_000)?;
         }
-        ensure!(
-            self.checkpoint_every >= 1,
-            "`checkpoint_every` must be >= 1"
-        );
-        ensure!(
-            self.latent_bias_init.is_finite() && self.latent_bias_init.abs() <= 100.0,
-            "`latent_bias_init` must be finite and in [-100, 100]"
-        );
-        ensure!(
-            self.eval_every == 0 || self.eval_episodes >= 1,
-            "`eval_episodes` must be at least 1 when `eval_every` is not 0"
-        );
+        int("threads", self.threads, 0, 4096)?;
         let c = &self.cacla;
-        ensure!(
-            (0.0..=1.0).contains(&c.gamma),
-            "`cacla.gamma` must be in [0, 1]"
-        );
-        ensure!(c.tau > 0.0 && c.tau <= 1.0, "`cacla.tau` must be in (0, 1]");
-        ensure!(
-            c.lr_critic > 0.0 && c.lr_actor > 0.0,
-            "`cacla.lr_critic` and `cacla.lr_actor` must be > 0"
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.per.alpha) && (0.0..=1.0).contains(&self.per.beta0),
-            "`per.alpha` and `per.beta0` must be in [0, 1]"
-        );
+        float("cacla.gamma", c.gamma as f64, 0.0, 1.0)?;
+        float_open_lo("cacla.tau", c.tau as f64, 0.0, 1.0)?;
+        float_open_lo("cacla.lr_critic", c.lr_critic, 0.0, 1.0)?;
+        float_open_lo("cacla.lr_actor", c.lr_actor, 0.0, 1.0)?;
+        float("cacla.lambda_rec", c.lambda_rec as f64, 0.0, 1e6)?;
+        float("cacla.lambda_critic", c.lambda_critic as f64, 0.0, 1e6)?;
+        float_open_lo("cacla.adam_eps", c.adam_eps as f64, 0.0, 1.0)?;
+        float("cacla.actor_out_init", c.actor_out_init as f64, 0.0, 10.0)?;
+        float("per.alpha", self.per.alpha, 0.0, 1.0)?;
+        float("per.beta0", self.per.beta0, 0.0, 1.0)?;
+        // ε > 0 keeps every priority, and so every importance weight, above 0 (Schaul et al.).
+        float_open_lo("per.eps", self.per.eps, 0.0, 1e6)?;
         self.world_model.validate()?;
         Ok(())
+    }
+
+    /// The large allocations a run of this config makes (environments, both replay buffers,
+    /// the learner's minibatch), for [`crate::memory::Need::check`] before any is made. The
+    /// local models' buffers grow with the ITM and are not counted.
+    pub fn memory(&self) -> crate::memory::Need {
+        use crate::agent::replay::{LatentTransition, PER_SLOT_BYTES, PIXEL_TRANSITION_BYTES};
+        let mut need = crate::memory::envs(&format!("`envs` = {}", self.envs), self.envs);
+        need.add(
+            format!("`pixel_buffer` = {}", self.pixel_buffer),
+            self.pixel_buffer as u64,
+            PIXEL_TRANSITION_BYTES,
+        )
+        .add(
+            format!("`latent_buffer` = {}", self.latent_buffer),
+            self.latent_buffer as u64,
+            std::mem::size_of::<LatentTransition>() as u64 + PER_SLOT_BYTES,
+        )
+        .add(
+            format!("`batch` = {}", self.batch),
+            self.batch as u64,
+            crate::memory::LEARNER_BYTES_PER_SAMPLE,
+        );
+        need
     }
 
     /// The resolved config as TOML (written to `DIR/config.toml`).
@@ -253,5 +331,42 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().to_string().contains("batch"));
+    }
+
+    /// Issue 19's cases: each value is refused with the field's name, from a file.
+    #[test]
+    fn non_finite_and_out_of_range_values_are_refused_by_name() {
+        let dir = std::env::temp_dir().join(format!("lagrasp-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("bad.toml");
+        for (text, field) in [
+            ("[cacla]\nactor_out_init = nan", "cacla.actor_out_init"),
+            ("[cacla]\nlambda_rec = -1.0", "cacla.lambda_rec"),
+            ("[cacla]\nlambda_critic = inf", "cacla.lambda_critic"),
+            ("[cacla]\nadam_eps = 0.0", "cacla.adam_eps"),
+            ("[cacla]\nlr_critic = inf", "cacla.lr_critic"),
+            ("[cacla]\nlr_actor = nan", "cacla.lr_actor"),
+            ("[per]\neps = 0.0", "per.eps"),
+            ("[per]\neps = nan", "per.eps"),
+            ("intrinsic_weight = nan", "intrinsic_weight"),
+            ("intrinsic_weight = -1.0", "intrinsic_weight"),
+            ("exploration_sigma = inf", "exploration_sigma"),
+            ("envs = 0", "envs"),
+            ("learning_starts = 1000000", "learning_starts"),
+            (
+                "[world_model]\nactor_sigma = nan",
+                "world_model.actor_sigma",
+            ),
+        ] {
+            std::fs::write(&p, text).unwrap();
+            let e = format!("{:#}", TrainConfig::load(&p).unwrap_err());
+            assert!(
+                e.contains(&format!("`{field}`")) && e.contains(&p.display().to_string()),
+                "{text}: {e}"
+            );
+        }
+        // The framework's initialisation (0) and the paper's values pass.
+        std::fs::write(&p, "[cacla]\nactor_out_init = 0.0").unwrap();
+        TrainConfig::load(&p).unwrap();
     }
 }

@@ -132,6 +132,17 @@ impl Imagination {
         self.d_max
     }
 
+    /// Whether this is the imagination [`Imagination::new`] makes of `kind`, `cfg` and `envs`,
+    /// but for its RNGs' states and its count (a loaded checkpoint's check).
+    pub fn matches(&self, kind: ImaginationKind, cfg: &WorldModelConfig, envs: usize) -> bool {
+        self.kind == kind
+            && self.d_max == cfg.d_max
+            && self.actor_sigma == cfg.actor_sigma
+            && self.clamp_latent == cfg.clamp_imagined_latent
+            && self.terminal_reward == cfg.imagined_terminal_reward
+            && self.rngs.len() == envs
+    }
+
     /// The number of environments (one RNG each).
     pub fn envs(&self) -> usize {
         self.rngs.len()

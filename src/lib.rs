@@ -10,6 +10,7 @@ pub mod eval;
 pub mod gpu;
 pub mod imagination;
 pub mod inspect;
+pub mod memory;
 pub mod plot;
 pub mod policy;
 pub mod render;

@@ -203,6 +203,9 @@ enum Cmd {
         /// `--episodes` may raise the target).
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "variant", "envs", "seed", "out"])]
         resume: Option<PathBuf>,
+        /// Replace the run already in `--out` (its checkpoint and files) instead of refusing.
+        #[arg(long, conflicts_with = "resume")]
+        overwrite: bool,
         /// Print the summary as one JSON object.
         #[arg(long)]
         json: bool,
@@ -373,6 +376,7 @@ fn main() -> Result<()> {
             device,
             out,
             resume,
+            overwrite,
             json,
         } => {
             let out = resume.clone().unwrap_or(out);
@@ -415,6 +419,7 @@ fn main() -> Result<()> {
             let opts = lagrasp::train::RunOptions {
                 progress: !json,
                 resume: resume.is_some(),
+                overwrite,
                 halt_after_checkpoint: None,
             };
             let s = lagrasp::train::run(cfg, &scene, &dev, &out, &opts)?;
@@ -537,6 +542,8 @@ fn main() -> Result<()> {
                 noise.is_finite() && noise >= 0.0,
                 "--noise must be finite and >= 0, got {noise}"
             );
+            anyhow::ensure!(episodes >= 1, "--episodes must be at least 1, got 0");
+            anyhow::ensure!(envs >= 1, "--envs must be at least 1, got 0");
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let dev = device.resolve()?;
             let mut pol = EvalPolicy::parse(&policy, envs, common.seed, &scene, &dev)?;

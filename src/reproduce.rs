@@ -423,6 +423,7 @@ fn run_one(
     let opts = RunOptions {
         progress: false,
         resume,
+        overwrite: false,
         halt_after_checkpoint: None,
     };
     let summary = crate::train::run(cfg, scene, device, dir, &opts)?;

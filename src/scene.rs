@@ -393,6 +393,20 @@ impl SceneSpec {
         colour("hand.thumb_colour", h.thumb_colour)?;
         colour("hand.index_colour", h.index_colour)?;
 
+        // The hand and the arm link clear the table: a body that starts inside a fixed one is
+        // pushed out by rapier's solver at speeds that turn its state into NaN.
+        let table_top = tb.center[1] + tb.half_extents[1];
+        let below = h.palm_half_extents[1]
+            .max(a.link_radius)
+            .max(h.finger_radius - h.index_heights[0].min(h.index_heights[1]).min(0.0));
+        if a.shoulder[1] - below < table_top {
+            bail!(
+                "field `arm.shoulder[1]` = {}: the hand would reach {below} m below it, under the \
+                 table's top at {table_top} (`table.center[1]` + `table.half_extents[1]`)",
+                a.shoulder[1]
+            );
+        }
+
         let c = &self.camera;
         vec3_range("camera.eye", c.eye, -100.0, 100.0)?;
         vec3_range("camera.target", c.target, -100.0, 100.0)?;

@@ -23,7 +23,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -324,11 +324,67 @@ struct TrainerState {
     eval_mark: u64,
 }
 
+impl TrainerState {
+    /// The checks a checkpoint's parts need beyond their own (each type checks itself when it is
+    /// decoded): their sizes agree with the config and the counters are in range, so nothing
+    /// later indexes past an array, loops without end or allocates wildly.
+    fn check(&self, cfg: &TrainConfig) -> Result<()> {
+        let n = cfg.envs;
+        anyhow::ensure!(
+            self.env.len() == n && self.frames.len() == n * FRAME_LEN && self.running.len() == n,
+            "it holds {} worlds, {} frames and {} episode totals for {n} environments",
+            self.env.len(),
+            self.frames.len() / FRAME_LEN,
+            self.running.len()
+        );
+        anyhow::ensure!(
+            self.imagination.matches(cfg.variant, &cfg.world_model, n),
+            "its imagination is not the config's (variant, D_max, σ or {n} environments)"
+        );
+        anyhow::ensure!(
+            self.world_model.config() == &cfg.world_model,
+            "its world model's config is not the run's"
+        );
+        anyhow::ensure!(
+            self.b_pixel.per.capacity() == cfg.pixel_buffer
+                && self.b_latent.per.capacity() == cfg.latent_buffer
+                && self.b_pixel.per.config() == &cfg.per
+                && self.b_latent.per.config() == &cfg.per,
+            "its replay buffers are not the config's (`pixel_buffer`, `latent_buffer`, `per`)"
+        );
+        // A budget is spent down below one update at the end of every step.
+        anyhow::ensure!(
+            (0.0..1.0).contains(&self.ae_budget) && (0.0..1.0).contains(&self.latent_budget),
+            "its update budgets ({}, {}) are out of range",
+            self.ae_budget,
+            self.latent_budget
+        );
+        anyhow::ensure!(
+            self.wall_s.is_finite()
+                && self.wall_s >= 0.0
+                && self.metrics_rows <= self.episodes as u64
+                && self.eval_rows <= self.episodes as u64
+                && self.eval_mark <= self.episodes as u64
+                && self.losses_rows <= self.env_steps,
+            "its counters disagree (episodes {}, env steps {}, rows {}/{}/{})",
+            self.episodes,
+            self.env_steps,
+            self.metrics_rows,
+            self.losses_rows,
+            self.eval_rows
+        );
+        Ok(())
+    }
+}
+
 impl Trainer {
     /// A fresh run: environments, renderer, networks, world model and buffers, all seeded.
     pub fn new(cfg: TrainConfig, scene: &SceneSpec, device: &ComputeDevice) -> Result<Self> {
         let cfg = cfg.resolved();
         cfg.validate()?;
+        cfg.memory()
+            .check()
+            .context("the config asks for more memory than there is")?;
         let n = cfg.envs;
         let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::new(scene, n, cfg.seed, threads)?;
@@ -424,21 +480,20 @@ impl Trainer {
     ) -> Result<Self> {
         let st: TrainerState = crate::checkpoint::load(path, CHECKPOINT_KIND)?;
         // Resolved before `episodes` changes: β's horizon stays the run's first target.
-        let mut cfg = st.cfg.resolved();
+        let mut cfg = st.cfg.clone().resolved();
         if let Some(e) = episodes {
             cfg.episodes = e;
         }
         cfg.validate()
             .with_context(|| format!("the config saved in {}", path.display()))?;
-        anyhow::ensure!(
-            st.env.len() == cfg.envs && st.frames.len() == cfg.envs * FRAME_LEN,
-            "{}: the checkpoint holds {} worlds for {} environments",
-            path.display(),
-            st.env.len(),
-            cfg.envs
-        );
+        st.check(&cfg)
+            .with_context(|| format!("{}: the checkpoint disagrees with itself", path.display()))?;
+        cfg.memory()
+            .check()
+            .context("the config asks for more memory than there is")?;
         let threads = crate::sim::threads_or_all(cfg.threads);
-        let env = VecEnv::restore(scene, &st.env, threads)?;
+        let env = VecEnv::restore(scene, &st.env, threads)
+            .with_context(|| format!("cannot restore the worlds of {}", path.display()))?;
         let renderer = Renderer::new(device, scene)?;
         let backend = LearnerBackend::for_device(device)?;
         let learner = Learner::from_state(cfg.cacla.clone(), &backend, st.learner)
@@ -1015,6 +1070,23 @@ impl RunFiles {
         self.eval.flush()?;
         Ok(())
     }
+
+    /// [`RunFiles::flush`], then fsync of the three files: what a checkpoint about to be written
+    /// counts is on disk before it (a crash of the machine, not only of the process, loses no
+    /// counted row).
+    pub fn sync(&mut self) -> Result<()> {
+        self.flush()?;
+        for (name, f) in [
+            ("metrics.csv", &self.metrics),
+            ("losses.csv", &self.losses),
+            ("eval.csv", &self.eval),
+        ] {
+            f.get_ref()
+                .sync_data()
+                .with_context(|| format!("cannot sync {}", self.dir.join(name).display()))?;
+        }
+        Ok(())
+    }
 }
 
 /// What a finished run reports.
@@ -1040,6 +1112,9 @@ pub struct RunOptions {
     pub progress: bool,
     /// Continue the run in `out` from its checkpoint instead of starting afresh.
     pub resume: bool,
+    /// Start afresh in a directory that holds a run (its checkpoint), replacing it; without it
+    /// that is an error, so no run is lost to a repeated command.
+    pub overwrite: bool,
     /// Stop right after the first checkpoint at or past this many episodes, as a kill would
     /// (for tests of `--resume`).
     pub halt_after_checkpoint: Option<usize>,
@@ -1057,6 +1132,25 @@ pub fn run(
 ) -> Result<TrainSummary> {
     let ckpt = out.join(CHECKPOINT_FILE);
     let saved_scene = out.join(SCENE_FILE);
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("cannot create the run directory {}", out.display()))?;
+    let _lock = lock_run_dir(out)?;
+    // A run killed before its first checkpoint has nothing to continue from: it starts again.
+    let resume = opts.resume && ckpt.exists();
+    if opts.resume && !resume {
+        eprintln!(
+            "{}: no checkpoint yet, so the run starts again from its beginning",
+            out.display()
+        );
+    }
+    if !opts.resume && ckpt.exists() && !opts.overwrite {
+        bail!(
+            "{} already holds a run (its {CHECKPOINT_FILE}): continue it with `lagrasp train \
+             --resume {}`, write the new one elsewhere with --out, or replace it with --overwrite",
+            out.display(),
+            out.display()
+        );
+    }
     if opts.resume {
         scene.ensure_saved_matches(
             &saved_scene,
@@ -1064,17 +1158,22 @@ pub fn run(
             "resume it without --scene, or with that file",
         )?;
     }
-    let (mut t, mut files) = if opts.resume {
+    let (mut t, mut files) = if resume {
         let t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
         let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows, t.eval_rows)?;
         (t, files)
     } else {
-        let cfg = cfg.resolved();
-        let files = RunFiles::create(out, &cfg)?;
+        // The trainer first (the config's checks and memory), then the files. The old run's
+        // checkpoint goes before anything else changes, so a kill in between never pairs it
+        // with the new run's files; the scene before the config, so a directory with a
+        // config.toml always has the scene it ran on.
+        let t = Trainer::new(cfg, scene, device)?;
+        for stale in [CHECKPOINT_FILE, POLICY_FILE, BEYOND_FILE] {
+            crate::checkpoint::remove_if_exists(out.join(stale))?;
+        }
         scene.save(&saved_scene)?;
-        // A new run in a reused directory must not inherit an older run's rows.
-        crate::checkpoint::remove_if_exists(out.join(BEYOND_FILE))?;
-        (Trainer::new(cfg, scene, device)?, files)
+        let files = RunFiles::create(out, &t.cfg)?;
+        (t, files)
     };
     let bar = if opts.progress {
         indicatif::ProgressBar::new(t.cfg.episodes as u64)
@@ -1091,7 +1190,7 @@ pub fn run(
     // the target now (they follow the logged rows; those already logged after the file was
     // written are skipped), keep the rest for a later raise. The file changes only when a call
     // finishes, so a kill in between loses nothing.
-    let prior = if opts.resume {
+    let prior = if resume {
         read_beyond(out)?
     } else {
         Vec::new()
@@ -1156,6 +1255,7 @@ pub fn run(
             t.world_model.nodes()
         ));
         if t.episodes >= next_ckpt && t.episodes < t.cfg.episodes {
+            files.sync()?;
             t.save(&ckpt)?;
             next_ckpt = (t.episodes / every + 1) * every;
             if opts.halt_after_checkpoint.is_some_and(|h| t.episodes >= h) {
@@ -1165,7 +1265,7 @@ pub fn run(
         }
     }
     bar.finish();
-    files.flush()?;
+    files.sync()?;
     t.save(&ckpt)?;
     let beyond_path = out.join(BEYOND_FILE);
     if beyond.is_empty() {
@@ -1176,6 +1276,34 @@ pub fn run(
         crate::checkpoint::write_atomic(&beyond_path, text.as_bytes())?;
     }
     summary(&t, out)
+}
+
+/// The lock file of a run directory (see [`lock_run_dir`]).
+pub const LOCK_FILE: &str = ".lock";
+
+/// Takes the run directory `dir` for this process: an exclusive lock on `dir/.lock`, held while
+/// the returned file lives and released by the OS when the process ends, however it ends. A
+/// second process on the same directory (a resume while the killed run's wrapper still runs it,
+/// a repeated command) is refused instead of interleaving its rows with the first's.
+pub fn lock_run_dir(dir: &Path) -> Result<File> {
+    let p = dir.join(LOCK_FILE);
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&p)
+        .with_context(|| format!("cannot open the lock file {}", p.display()))?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => bail!(
+            "{} is in use by another lagrasp process (it holds {}); wait for it or stop it",
+            dir.display(),
+            p.display()
+        ),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("cannot lock {}", p.display()))
+        }
+    }
 }
 
 /// The summary of a run, from its `metrics.csv` (so a resumed run counts every episode).

@@ -490,3 +490,69 @@ fn bench_train_measures_a_full_buffer_or_a_runs_checkpoint_by_stage() {
     assert!(from["start_env_steps"].as_u64().unwrap() > 0, "{from}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A run directory holds one run: a fresh run in a directory with a checkpoint is refused
+/// unless `overwrite`, which replaces it whole; a resume of a run killed before its first
+/// checkpoint starts it again; a second process on a directory in use is refused.
+#[test]
+fn a_run_directory_is_never_overwritten_or_shared_by_accident() {
+    let dir = std::env::temp_dir().join(format!("lagrasp-rundir-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let sc = SceneSpec::default_scene();
+    let dev = ComputeDevice::Cpu;
+    let cfg = TrainConfig {
+        episodes: 4,
+        ..small_config(8)
+    };
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &RunOptions::default()).unwrap();
+    let first = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let e = lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &RunOptions::default()).unwrap_err();
+    assert!(format!("{e:#}").contains("--resume"), "{e:#}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("metrics.csv")).unwrap(),
+        first
+    );
+
+    // Killed before its first checkpoint: a config and CSVs, no checkpoint.
+    std::fs::remove_file(dir.join(CHECKPOINT_FILE)).unwrap();
+    std::fs::write(dir.join("metrics.csv"), "episode\n999\n").unwrap();
+    let resumed = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &resumed).unwrap();
+    let no_wall = |text: &str| -> Vec<String> {
+        text.lines()
+            .map(|l| {
+                let mut f: Vec<&str> = l.split(',').collect();
+                f.remove(9); // wall_s
+                f.join(",")
+            })
+            .collect()
+    };
+    let again = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    assert_eq!(
+        no_wall(&again),
+        no_wall(&first),
+        "the run did not start again"
+    );
+
+    let other = TrainConfig {
+        seed: 9,
+        ..cfg.clone()
+    };
+    let overwrite = RunOptions {
+        overwrite: true,
+        ..Default::default()
+    };
+    lagrasp::train::run(other, &sc, &dev, &dir, &overwrite).unwrap();
+    assert_ne!(
+        std::fs::read_to_string(dir.join("metrics.csv")).unwrap(),
+        first
+    );
+
+    let lock = lagrasp::train::lock_run_dir(&dir).unwrap();
+    let e = lagrasp::train::run(cfg, &sc, &dev, &dir, &resumed).unwrap_err();
+    assert!(format!("{e:#}").contains("in use by another"), "{e:#}");
+    drop(lock);
+}

@@ -340,7 +340,7 @@ fn bad_inputs_are_errors() {
         ..Default::default()
     };
     let e = WorldModel::new(bad, 1).err().unwrap().to_string();
-    assert!(e.contains("`d_max`"), "{e}");
+    assert!(e.contains("`world_model.d_max`"), "{e}");
 }
 
 #[test]

@@ -309,6 +309,14 @@ impl Prioritizer {
     }
 }
 
+/// The bytes a slot of capacity costs in a [`Prioritizer`]'s sum tree at most: sum and min,
+/// f64, inner nodes included, with the leaves rounded up to a power of two (2 × 2 × 2 × 8).
+pub const PER_SLOT_BYTES: u64 = 64;
+
+/// The bytes one transition of [`PixelReplay`] holds: s and s′ (u8 frames), a, r, the terminal
+/// flag and its sum-tree slot.
+pub const PIXEL_TRANSITION_BYTES: u64 = 2 * FRAME_LEN as u64 + 8 + 4 + 1 + PER_SLOT_BYTES;
+
 /// B_pixel: (s, a, r, s′, terminal), frames as u8.
 ///
 /// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `pixel-replay`), frames as raw bytes.

@@ -63,6 +63,7 @@ impl VecEnv {
     /// `n` environments of `scene`, seeded from `seed`, stepped on `threads` threads.
     pub fn new(scene: &SceneSpec, n: usize, seed: u64, threads: usize) -> anyhow::Result<Self> {
         anyhow::ensure!(n > 0, "the number of environments must be at least 1");
+        crate::memory::envs(&format!("{n} environments"), n).check()?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.max(1))
             .build()?;
@@ -206,6 +207,11 @@ impl VecEnv {
         threads: usize,
     ) -> anyhow::Result<Self> {
         anyhow::ensure!(!snaps.is_empty(), "a VecEnv snapshot holds no worlds");
+        crate::memory::envs("the snapshot's worlds", snaps.len()).check()?;
+        for (i, s) in snaps.iter().enumerate() {
+            s.check(scene)
+                .map_err(|e| anyhow::anyhow!("environment {i} of the snapshot: {e}"))?;
+        }
         let mut env = Self::new(scene, 1, 0, threads)?;
         let scene = Arc::new(scene.clone());
         env.worlds = env.pool.install(|| {

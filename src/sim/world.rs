@@ -142,6 +142,33 @@ pub struct WorldSnapshot {
     pub physics_steps: u64,
 }
 
+impl WorldSnapshot {
+    /// Whether `scene` could have made this snapshot (a loaded file's check, before its actions
+    /// are replayed through rapier): the glass where `scene` spawns glasses, and fewer actions
+    /// than an episode's `task.max_steps`.
+    pub fn check(&self, scene: &SceneSpec) -> anyhow::Result<()> {
+        let (deg, r) = self.glass;
+        let [lo, hi] = scene.glass.spawn_deg;
+        let j = scene.glass.spawn_radius_jitter;
+        let reach = scene.hand.reach;
+        anyhow::ensure!(
+            deg.is_finite()
+                && (lo..=hi).contains(&deg)
+                && r.is_finite()
+                && (r - reach).abs() <= j + 1e-5,
+            "a world's glass at ({deg}°, {r} m) is not where the scene spawns glasses \
+             ({lo}° to {hi}°, {reach} ± {j} m)"
+        );
+        anyhow::ensure!(
+            self.actions.len() < scene.task.max_steps as usize,
+            "a world's episode has {} actions, but episodes end after {}",
+            self.actions.len(),
+            scene.task.max_steps
+        );
+        Ok(())
+    }
+}
+
 impl GraspWorld {
     /// A new environment whose episodes are drawn from `seed`; starts an episode.
     pub fn new(scene: Arc<SceneSpec>, seed: u64) -> Self {

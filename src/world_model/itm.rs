@@ -29,11 +29,15 @@
 //! and free list (in reuse order); the search mirror and the live count are rebuilt, and the
 //! invariants checked, when it is deserialised.
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{Latent, LATENT_DIM};
+
+/// The error of a finite φ whose squared distance to every node overflows f32.
+const TOO_FAR: &str = "the latent φ is so large that its squared distance to every ITM node \
+     overflows: the encoder diverged";
 
 /// An ITM node: its slot.
 pub type NodeId = u32;
@@ -330,9 +334,7 @@ impl Itm {
             return Ok(step(v, v, true));
         }
         if self.live == 1 {
-            let (n, d) = self
-                .nearest(phi)
-                .expect("one live node and a finite stimulus");
+            let (n, d) = self.nearest(phi).context(TOO_FAR)?;
             if d > self.e_max_sq {
                 let v = self.add_node(phi);
                 self.connect(v, n);
@@ -342,9 +344,7 @@ impl Itm {
         }
 
         // 1. Matching.
-        let (n, n2) = self
-            .nearest2(phi)
-            .expect("two live nodes and a finite stimulus");
+        let (n, n2) = self.nearest2(phi).context(TOO_FAR)?;
         let mut out = step(n, n, false);
 
         // 2. Edge adaptation.
@@ -521,6 +521,22 @@ mod tests {
         let s = m.update(&p(3.0, 0.0)).unwrap();
         assert_eq!((s.node, s.winner, s.created, m.len()), (1, 0, true, 2));
         assert!(has_edge(&m, 0, 1));
+    }
+
+    /// A huge but finite φ (its squared distances overflow to inf) is an error, not a panic,
+    /// with one node and with two; the map is unchanged.
+    #[test]
+    fn a_latent_too_large_to_measure_is_an_error() {
+        let huge = p(3e38, -3e38);
+        let mut m = Itm::new(6.0);
+        m.update(&p(0.0, 0.0)).unwrap();
+        let e = m.update(&huge).unwrap_err().to_string();
+        assert!(e.contains("encoder diverged"), "{e}");
+        m.update(&p(9.0, 0.0)).unwrap();
+        assert_eq!(m.len(), 2);
+        let e = m.update(&huge).unwrap_err().to_string();
+        assert!(e.contains("encoder diverged"), "{e}");
+        assert_eq!(m.len(), 2);
     }
 
     #[test]

@@ -250,39 +250,69 @@ impl Default for WorldModelConfig {
 impl WorldModelConfig {
     /// Checks every value against its allowed range; the error names the field and the range.
     pub fn validate(&self) -> Result<()> {
-        range("e_max", self.e_max as f64, 1e-6, 1e6)?;
+        range("world_model.e_max", self.e_max as f64, 1e-6, 1e6)?;
         range(
-            "latent_variance_rate",
+            "world_model.latent_variance_rate",
             self.latent_variance_rate as f64,
             1e-9,
             1.0,
         )?;
         range(
-            "latent_variance_floor",
+            "world_model.latent_variance_floor",
             self.latent_variance_floor as f64,
             1e-9,
             1e6,
         )?;
-        range("sigma", self.sigma as f64, 1.0, 100_000.0)?;
-        range("lp_window", self.lp_window as f64, 1.0, 100_000.0)?;
+        range("world_model.sigma", self.sigma as f64, 1.0, 100_000.0)?;
+        range(
+            "world_model.lp_window",
+            self.lp_window as f64,
+            1.0,
+            100_000.0,
+        )?;
         if self.hidden != local_models::HIDDEN {
             bail!(
-                "field `hidden` = {} is not allowed: must be {} (§V; the parameter layout is fixed)",
+                "field `world_model.hidden` = {} is not allowed: must be {} (§V; the parameter layout is fixed)",
                 self.hidden,
                 local_models::HIDDEN
             );
         }
-        range("learning_rate", self.learning_rate as f64, 1e-9, 1.0)?;
-        range_open_hi("adam_beta1", self.adam_beta1 as f64, 0.0, 1.0)?;
-        range_open_hi("adam_beta2", self.adam_beta2 as f64, 0.0, 1.0)?;
-        range("adam_epsilon", self.adam_epsilon as f64, 1e-12, 1.0)?;
-        range("train_steps", self.train_steps as f64, 0.0, 1000.0)?;
-        range("minibatch", self.minibatch as f64, 1.0, 4096.0)?;
-        range("buffer_size", self.buffer_size as f64, 1.0, 1_000_000.0)?;
-        range("d_max", self.d_max as f64, 0.0, 1000.0)?;
-        range("actor_sigma", self.actor_sigma as f64, 0.0, 10.0)?;
         range(
-            "imagined_terminal_reward",
+            "world_model.learning_rate",
+            self.learning_rate as f64,
+            1e-9,
+            1.0,
+        )?;
+        range_open_hi("world_model.adam_beta1", self.adam_beta1 as f64, 0.0, 1.0)?;
+        range_open_hi("world_model.adam_beta2", self.adam_beta2 as f64, 0.0, 1.0)?;
+        range(
+            "world_model.adam_epsilon",
+            self.adam_epsilon as f64,
+            1e-12,
+            1.0,
+        )?;
+        range(
+            "world_model.train_steps",
+            self.train_steps as f64,
+            0.0,
+            1000.0,
+        )?;
+        range("world_model.minibatch", self.minibatch as f64, 1.0, 4096.0)?;
+        range(
+            "world_model.buffer_size",
+            self.buffer_size as f64,
+            1.0,
+            1_000_000.0,
+        )?;
+        range("world_model.d_max", self.d_max as f64, 0.0, 1000.0)?;
+        range(
+            "world_model.actor_sigma",
+            self.actor_sigma as f64,
+            0.0,
+            10.0,
+        )?;
+        range(
+            "world_model.imagined_terminal_reward",
             self.imagined_terminal_reward as f64,
             0.0,
             1e6,
@@ -705,19 +735,28 @@ mod tests {
             ..Default::default()
         };
         let e = c.validate().unwrap_err().to_string();
-        assert!(e.contains("`sigma`") && e.contains("[1, 100000]"), "{e}");
+        assert!(
+            e.contains("`world_model.sigma`") && e.contains("[1, 100000]"),
+            "{e}"
+        );
         let c = WorldModelConfig {
             adam_beta2: 1.0,
             ..Default::default()
         };
         let e = c.validate().unwrap_err().to_string();
-        assert!(e.contains("`adam_beta2`") && e.contains("[0, 1)"), "{e}");
+        assert!(
+            e.contains("`world_model.adam_beta2`") && e.contains("[0, 1)"),
+            "{e}"
+        );
         let c = WorldModelConfig {
             hidden: 32,
             ..Default::default()
         };
         let e = c.validate().unwrap_err().to_string();
-        assert!(e.contains("`hidden`") && e.contains("must be 20"), "{e}");
+        assert!(
+            e.contains("`world_model.hidden`") && e.contains("must be 20"),
+            "{e}"
+        );
     }
 
     #[test]
