@@ -101,6 +101,33 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     write_atomic_with(path, |w| Ok(w.write_all(bytes)?))
 }
 
+/// Writes `bytes` to `path` only if no file is there, atomically and with one winner among
+/// processes racing to create it: a uniquely named temp file, fsync, then a hard link to
+/// `path`, which fails if `path` exists. Returns whether this call wrote it.
+pub fn write_new(path: impl AsRef<Path>, bytes: &[u8]) -> Result<bool> {
+    let path = path.as_ref();
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{}.new", std::process::id()));
+    let tmp = path.with_file_name(name);
+    let res = (|| -> Result<bool> {
+        let mut f = File::create(&tmp)
+            .with_context(|| format!("cannot create the temp file {}", tmp.display()))?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        match fs::hard_link(&tmp, path) {
+            Ok(()) => {
+                sync_dir(path);
+                Ok(true)
+            }
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => Ok(false),
+            Err(e) => Err(e).with_context(|| format!("cannot create {}", path.display())),
+        }
+    })();
+    let _ = fs::remove_file(&tmp);
+    res.with_context(|| format!("writing {}", path.display()))
+}
+
 /// Removes the file at `path` if there is one.
 pub fn remove_if_exists(path: impl AsRef<Path>) -> Result<()> {
     let path = path.as_ref();

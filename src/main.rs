@@ -154,6 +154,15 @@ enum Cmd {
         /// Output folder: runs/, preset.toml, scene.toml, table1.md, fig4.png, fig5.png.
         #[arg(long, default_value = "runs/reproduce")]
         out: PathBuf,
+        /// Run only shard I of K (0-based): the runs at positions i of the preset's run list
+        /// with i mod K = I, and no report (`lagrasp report DIR` afterwards). Without it, a Slurm
+        /// array task's SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT (or _MIN/_MAX) set it.
+        #[arg(long, value_name = "I/K")]
+        shard: Option<String>,
+        /// Print the runs with their shard (of K, default 1), state and estimated time left,
+        /// and run nothing.
+        #[arg(long, value_name = "K", num_args = 0..=1, default_missing_value = "1")]
+        plan: Option<usize>,
         /// Print the summary as one JSON object.
         #[arg(long)]
         json: bool,
@@ -321,11 +330,70 @@ fn main() -> Result<()> {
             scene,
             device,
             out,
+            shard,
+            plan,
             json,
         } => {
+            let preset = lagrasp::reproduce::Preset::get(preset).with_seeds(seeds, fig5_seeds)?;
+            if let Some(k) = plan {
+                let (runs, rate, length, source) = lagrasp::reproduce::plan(&preset, &out, k)?;
+                if json {
+                    println!("{}", serde_json::to_string(&runs)?);
+                    return Ok(());
+                }
+                println!(
+                    "{} runs of {} episodes in {}, {k} shard(s); estimates at {rate:.2} env \
+                     steps/s and {length:.1} steps per episode ({source})",
+                    runs.len(),
+                    preset.episodes,
+                    out.display()
+                );
+                println!(
+                    "{:<14} {:>5} {:>8} {:>9} {:>9}",
+                    "run", "shard", "state", "episodes", "est. h"
+                );
+                for r in &runs {
+                    println!(
+                        "{:<14} {:>5} {:>8} {:>9} {:>9.2}",
+                        r.name,
+                        r.shard,
+                        r.state,
+                        r.episodes_done,
+                        r.est_s / 3600.0
+                    );
+                }
+                let per_shard: Vec<f64> = (0..k)
+                    .map(|i| runs.iter().filter(|r| r.shard == i).map(|r| r.est_s).sum())
+                    .collect();
+                for (i, t) in per_shard.iter().enumerate() {
+                    println!("shard {i}: {:.2} h with one run at a time", t / 3600.0);
+                }
+                println!(
+                    "the array's wall time is about its longest shard's: {:.2} h",
+                    per_shard.iter().cloned().fold(0.0, f64::max) / 3600.0
+                );
+                return Ok(());
+            }
+            let shard = match shard {
+                Some(text) => Some(lagrasp::reproduce::Shard::parse(&text)?),
+                None => lagrasp::reproduce::Shard::from_slurm(|k| std::env::var(k).ok())?,
+            };
+            if let Some(sh) = shard {
+                eprintln!(
+                    "reproduce: shard {} of {} (runs i with i mod {} = {}){}",
+                    sh.index,
+                    sh.count,
+                    sh.count,
+                    sh.index,
+                    if std::env::var("SLURM_ARRAY_TASK_ID").is_ok() {
+                        ", from the Slurm array"
+                    } else {
+                        ""
+                    }
+                );
+            }
             let dev = device.resolve()?;
             let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
-            let preset = lagrasp::reproduce::Preset::get(preset).with_seeds(seeds, fig5_seeds)?;
             let scene = match scene {
                 Some(p) => SceneSpec::load(&p)?,
                 None => SceneSpec::embedded(&preset.scene)?,
@@ -341,10 +409,16 @@ fn main() -> Result<()> {
             let opts = lagrasp::reproduce::ReproduceOptions {
                 jobs,
                 verbose: true,
+                shard,
             };
             let s = lagrasp::reproduce::reproduce(preset, &scene, &dev, &out, &opts)?;
             if json {
                 println!("{}", serde_json::to_string(&s)?);
+            } else if let Some(sh) = shard {
+                println!(
+                    "shard {} of {}: {} runs: {} already finished, {} resumed, {} started; {:.0} s. When every shard has finished: lagrasp report {}",
+                    sh.index, sh.count, s.runs, s.skipped, s.resumed, s.started, s.wall_s, out.display()
+                );
             } else {
                 println!(
                     "{} runs: {} already finished, {} resumed, {} started; {:.0} s. Wrote {}/table1.md, fig4.png, fig5.png",

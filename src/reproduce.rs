@@ -256,6 +256,15 @@ impl Preset {
         } == *other
     }
 
+    /// Episodes of each run's held-out evaluation in the report (issue 18): 200 placements, a
+    /// few for the plumbing preset.
+    pub fn held_out_episodes(&self) -> usize {
+        match self.name {
+            PresetName::Smoke => 4,
+            _ => crate::report::HELD_OUT_EPISODES,
+        }
+    }
+
     /// The config of one run.
     pub fn config(&self, r: &RunSpec) -> TrainConfig {
         let mut c = self.base.clone();
@@ -282,6 +291,76 @@ impl RunSpec {
     }
 }
 
+/// One shard of a sweep: shard `index` of `count` (0-based) runs the runs whose position `i`
+/// in [`Preset::runs`]' order has `i % count == index` (round robin, so every shard gets a mix
+/// of Table I's and Fig. 5's runs, and K shards cover every run exactly once).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    /// `I/K`, e.g. `0/3`.
+    pub fn parse(text: &str) -> Result<Self> {
+        let bad = || anyhow::anyhow!("--shard {text:?} is not I/K with 0 <= I < K (e.g. 0/3)");
+        let (i, k) = text.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse().map_err(|_| bad())?,
+            k.trim().parse().map_err(|_| bad())?,
+        );
+        Self::new(index, count).map_err(|_| bad())
+    }
+
+    fn new(index: usize, count: usize) -> Result<Self> {
+        anyhow::ensure!(
+            count >= 1 && index < count,
+            "shard {index} of {count} does not exist (0 <= I < K)"
+        );
+        Ok(Self { index, count })
+    }
+
+    /// The shard a Slurm array task is: `SLURM_ARRAY_TASK_ID` of `SLURM_ARRAY_TASK_COUNT`
+    /// tasks, or of `SLURM_ARRAY_TASK_MAX − SLURM_ARRAY_TASK_MIN + 1` counted from the minimum
+    /// (arrays such as `--array=1-12`). `None` outside an array job.
+    pub fn from_slurm(var: impl Fn(&str) -> Option<String>) -> Result<Option<Self>> {
+        let get = |name: &str| -> Result<Option<usize>> {
+            var(name)
+                .map(|v| {
+                    v.trim()
+                        .parse()
+                        .with_context(|| format!("{name} = {v:?} is not a number"))
+                })
+                .transpose()
+        };
+        let Some(id) = get("SLURM_ARRAY_TASK_ID")? else {
+            return Ok(None);
+        };
+        let (min, max, count) = (
+            get("SLURM_ARRAY_TASK_MIN")?,
+            get("SLURM_ARRAY_TASK_MAX")?,
+            get("SLURM_ARRAY_TASK_COUNT")?,
+        );
+        let shard = match (min, max, count) {
+            (Some(min), Some(max), _) if max >= min && id >= min => {
+                Self::new(id - min, max - min + 1)
+            }
+            (_, _, Some(count)) => Self::new(id, count),
+            _ => anyhow::bail!(
+                "SLURM_ARRAY_TASK_ID = {id}, but neither SLURM_ARRAY_TASK_COUNT nor \
+                 SLURM_ARRAY_TASK_MIN/MAX say how many tasks the array has"
+            ),
+        }
+        .context("the Slurm array's task")?;
+        Ok(Some(shard))
+    }
+
+    /// Whether the run at position `i` of [`Preset::runs`] is this shard's.
+    pub fn owns(&self, i: usize) -> bool {
+        i % self.count == self.index
+    }
+}
+
 /// How `reproduce` runs.
 #[derive(Clone, Debug)]
 pub struct ReproduceOptions {
@@ -289,6 +368,8 @@ pub struct ReproduceOptions {
     pub jobs: usize,
     /// Print a line as each run starts and ends.
     pub verbose: bool,
+    /// Only this shard's runs, and no report (`lagrasp report` merges the shards afterwards).
+    pub shard: Option<Shard>,
 }
 
 /// What a `reproduce` call did.
@@ -340,11 +421,38 @@ pub fn reproduce(
         out,
         "pass that file as --scene, or use another --out",
     )?;
-    crate::checkpoint::write_atomic(&saved, toml::to_string(&preset)?.as_bytes())?;
-    scene.save(&saved_scene)?;
+    let preset_text = toml::to_string(&preset)?;
+    match opts.shard {
+        // One writer: the first shard to get here creates each file (never replaced), and every
+        // other checks it against its own (the checks above compared the protocol and scene).
+        Some(_) => {
+            if !crate::checkpoint::write_new(&saved, preset_text.as_bytes())? {
+                let text = std::fs::read_to_string(&saved)
+                    .with_context(|| format!("cannot read {}", saved.display()))?;
+                anyhow::ensure!(
+                    text == preset_text,
+                    "{} was written for other seed counts (--seeds, --fig5-seeds) than this \
+                     shard's: every shard of a sweep must be given the same ones",
+                    saved.display()
+                );
+            }
+            crate::checkpoint::write_new(&saved_scene, toml::to_string(scene)?.as_bytes())?;
+            scene.ensure_saved_matches(&saved_scene, out, "give every shard the same --scene")?;
+        }
+        None => {
+            crate::checkpoint::write_atomic(&saved, preset_text.as_bytes())?;
+            scene.save(&saved_scene)?;
+        }
+    }
 
     let t0 = std::time::Instant::now();
-    let specs = preset.runs();
+    let specs: Vec<RunSpec> = preset
+        .runs()
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| opts.shard.is_none_or(|sh| sh.owns(*i)))
+        .map(|(_, r)| r)
+        .collect();
     let next = AtomicUsize::new(0);
     let summary = Mutex::new(ReproduceSummary {
         runs: specs.len(),
@@ -383,15 +491,109 @@ pub fn reproduce(
     if let Some(e) = first_error.into_inner().unwrap_or(None) {
         return Err(e);
     }
-    // The held-out evaluation (issue 18): 200 placements, a few for the plumbing preset.
-    let held_out = match preset.name {
-        PresetName::Smoke => 4,
-        _ => crate::report::HELD_OUT_EPISODES,
-    };
-    crate::report::report(&[out.to_path_buf()], out, held_out)?;
+    // A shard leaves the report to one `lagrasp report` after every shard (two shards must not
+    // write the same table).
+    if opts.shard.is_none() {
+        crate::report::report(&[out.to_path_buf()], out, preset.held_out_episodes())?;
+    }
     let mut s = summary.into_inner().unwrap_or_default();
     s.wall_s = t0.elapsed().as_secs_f64();
     Ok(s)
+}
+
+/// The rate a plan assumes where `out` has no finished run to measure one from: environment
+/// steps/s per run, measured on this project's 2-core machine with two runs at a time (the
+/// `cpu` preset's `static-d7-s1` 5.93 and `none-d7-s1` 5.96, `docs/reproduce-cpu-v7`).
+pub const PLAN_STEPS_PER_S: f64 = 5.9;
+/// Environment steps per episode a plan assumes without a finished run (the same two runs:
+/// 31 and 40; the 50-step limit bounds it).
+pub const PLAN_STEPS_PER_EPISODE: f64 = 36.0;
+
+/// One run of a plan (`reproduce --plan`).
+#[derive(Clone, Debug, Serialize)]
+pub struct PlannedRun {
+    pub name: String,
+    pub shard: usize,
+    /// `done`, `partial` (a checkpoint) or `new`.
+    pub state: &'static str,
+    /// Episodes already logged (`metrics.csv`).
+    pub episodes_done: usize,
+    /// The estimated seconds left.
+    pub est_s: f64,
+}
+
+/// What `reproduce` would do with `preset` in `out` as `shards` shards, without doing it: each
+/// run with its shard, its state and the seconds it still needs at the rate measured from
+/// `out`'s finished runs (their mean env steps/s and steps per episode), or at
+/// [`PLAN_STEPS_PER_S`] and [`PLAN_STEPS_PER_EPISODE`] without any. Returns the runs and the
+/// rate used, with where it came from.
+pub fn plan(
+    preset: &Preset,
+    out: &Path,
+    shards: usize,
+) -> Result<(Vec<PlannedRun>, f64, f64, String)> {
+    anyhow::ensure!(shards >= 1, "--plan needs at least 1 shard");
+    let runs = preset.runs();
+    let (mut rates, mut lengths) = (Vec::new(), Vec::new());
+    for r in &runs {
+        let done = out.join("runs").join(r.name()).join(DONE_FILE);
+        if let Ok(text) = std::fs::read_to_string(&done) {
+            let s: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("invalid {}", done.display()))?;
+            if let (Some(rate), Some(steps), Some(eps)) = (
+                s["env_steps_per_s"].as_f64(),
+                s["env_steps"].as_f64(),
+                s["episodes"].as_f64(),
+            ) {
+                if rate > 0.0 && eps > 0.0 {
+                    rates.push(rate);
+                    lengths.push(steps / eps);
+                }
+            }
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (rate, length, source) = if rates.is_empty() {
+        (
+            PLAN_STEPS_PER_S,
+            PLAN_STEPS_PER_EPISODE,
+            "no finished run in the folder: the rate measured on this project's 2-core machine, \
+             two runs at a time"
+                .to_string(),
+        )
+    } else {
+        (
+            mean(&rates),
+            mean(&lengths),
+            format!("the mean of the folder's {} finished runs", rates.len()),
+        )
+    };
+    let planned = runs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let dir = out.join("runs").join(r.name());
+            let logged = std::fs::read_to_string(dir.join("metrics.csv"))
+                .map(|t| t.lines().skip(1).filter(|l| !l.is_empty()).count())
+                .unwrap_or(0);
+            let (state, episodes_done) = if dir.join(DONE_FILE).exists() {
+                ("done", preset.episodes)
+            } else if dir.join(CHECKPOINT_FILE).exists() {
+                ("partial", logged.min(preset.episodes))
+            } else {
+                ("new", 0)
+            };
+            let left = (preset.episodes - episodes_done) as f64;
+            PlannedRun {
+                name: r.name(),
+                shard: i % shards,
+                state,
+                episodes_done,
+                est_s: left * length / rate,
+            }
+        })
+        .collect();
+    Ok((planned, rate, length, source))
 }
 
 enum Outcome {
@@ -453,6 +655,61 @@ fn run_one(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn k_shards_cover_every_run_exactly_once() {
+        let runs = Preset::paper().runs().len();
+        for k in 1..=7 {
+            let mut owners = vec![0; runs];
+            for index in 0..k {
+                let sh = Shard::new(index, k).unwrap();
+                (0..runs)
+                    .filter(|&i| sh.owns(i))
+                    .for_each(|i| owners[i] += 1);
+            }
+            assert!(owners.iter().all(|&n| n == 1), "{k} shards: {owners:?}");
+        }
+        assert_eq!(Shard::parse(" 2/3").unwrap(), Shard { index: 2, count: 3 });
+        for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
+            assert!(Shard::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_slurm_array_task_is_its_shard() {
+        let env = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| pairs.iter().find(|p| p.0 == k).map(|p| p.1.to_string())
+        };
+        assert_eq!(Shard::from_slurm(env(&[])).unwrap(), None);
+        let count = env(&[
+            ("SLURM_ARRAY_TASK_ID", "4"),
+            ("SLURM_ARRAY_TASK_COUNT", "5"),
+        ]);
+        assert_eq!(
+            Shard::from_slurm(count).unwrap(),
+            Some(Shard { index: 4, count: 5 })
+        );
+        // --array=1-12: task 1 is shard 0 of 12.
+        let range = env(&[
+            ("SLURM_ARRAY_TASK_ID", "1"),
+            ("SLURM_ARRAY_TASK_MIN", "1"),
+            ("SLURM_ARRAY_TASK_MAX", "12"),
+            ("SLURM_ARRAY_TASK_COUNT", "12"),
+        ]);
+        assert_eq!(
+            Shard::from_slurm(range).unwrap(),
+            Some(Shard {
+                index: 0,
+                count: 12
+            })
+        );
+        assert!(Shard::from_slurm(env(&[("SLURM_ARRAY_TASK_ID", "1")])).is_err());
+        assert!(Shard::from_slurm(env(&[
+            ("SLURM_ARRAY_TASK_ID", "x"),
+            ("SLURM_ARRAY_TASK_COUNT", "2")
+        ]))
+        .is_err());
+    }
 
     #[test]
     fn presets_list_table1_then_fig5_runs() {

@@ -983,12 +983,15 @@ impl RunFiles {
             writeln!(f, "{header}")?;
             Ok(f)
         };
-        Ok(Self {
+        let mut files = Self {
             metrics: open("metrics.csv", METRICS_HEADER)?,
             losses: open("losses.csv", LOSSES_HEADER)?,
             eval: open("eval.csv", EVAL_HEADER)?,
             dir: dir.to_path_buf(),
-        })
+        };
+        // The headers are in the files from the start (a run read before its first episode).
+        files.flush()?;
+        Ok(files)
     }
 
     /// Reopens the files of a run being resumed, keeping the header and the first

@@ -151,6 +151,7 @@ fn mutated_scene_files_load_as_valid_scenes_or_errors() {
             }
         }
     }
+    eprintln!("{accepted} accepted, {refused} refused");
     assert!(
         accepted > 100 && refused > 100,
         "{accepted} accepted, {refused} refused"
@@ -178,6 +179,7 @@ fn mutated_config_files_load_as_valid_configs_or_errors() {
             }
         }
     }
+    eprintln!("{accepted} accepted, {refused} refused");
     assert!(
         accepted > 100 && refused > 100,
         "{accepted} accepted, {refused} refused"
@@ -271,6 +273,7 @@ fn mutated_checkpoints_resume_as_valid_runs_or_errors() {
             }
         }
     }
+    eprintln!("{accepted} accepted, {refused} refused");
     assert!(
         accepted > 10 && refused > 50,
         "{accepted} accepted, {refused} refused"

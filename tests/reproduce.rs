@@ -154,3 +154,132 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
     assert!(err.contains("no finished runs"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `lagrasp reproduce --preset smoke --jobs 1 --json` into `out` with extra arguments and
+/// environment, started (not waited for).
+fn spawn_smoke(out: &Path, args: &[&str], env: &[(&str, &str)]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_lagrasp"))
+        .args([
+            "reproduce",
+            "--preset",
+            "smoke",
+            "--jobs",
+            "1",
+            "--json",
+            "--out",
+        ])
+        .arg(out)
+        .args(args)
+        .env("LAGRASP_DEVICE", "cpu")
+        .envs(env.iter().copied())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits for the shard processes: each succeeded; their summaries and stderr.
+fn finish(children: Vec<std::process::Child>) -> Vec<(serde_json::Value, String)> {
+    children
+        .into_iter()
+        .map(|c| {
+            let out = c.wait_with_output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr).into_owned();
+            assert!(out.status.success(), "a shard failed:\n{err}");
+            (serde_json::from_slice(&out.stdout).unwrap(), err)
+        })
+        .collect()
+}
+
+/// The smoke preset as 3 shard processes started side by side, into one shared folder (shard 0
+/// by `--shard`, shards 1 and 2 as Slurm array tasks would be told) and into folders of their
+/// own, gives after `report` the same table1.md and runs.md as one process running it whole.
+#[test]
+fn three_shards_side_by_side_give_the_same_tables_as_one_process() {
+    let base = std::env::temp_dir().join(format!("lagrasp-shards-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (one, shared) = (base.join("one"), base.join("shared"));
+    let whole = reproduce_smoke(one.to_str().unwrap());
+    assert_eq!(whole["runs"], 8);
+
+    let results = finish(vec![
+        spawn_smoke(&shared, &["--shard", "0/3"], &[]),
+        // An array --array=1-3: task 2 is the second of three.
+        spawn_smoke(
+            &shared,
+            &[],
+            &[
+                ("SLURM_ARRAY_TASK_ID", "2"),
+                ("SLURM_ARRAY_TASK_MIN", "1"),
+                ("SLURM_ARRAY_TASK_MAX", "3"),
+            ],
+        ),
+        spawn_smoke(
+            &shared,
+            &[],
+            &[
+                ("SLURM_ARRAY_TASK_ID", "2"),
+                ("SLURM_ARRAY_TASK_COUNT", "3"),
+            ],
+        ),
+    ]);
+    // Round robin over the 8 runs: 3, 3 and 2.
+    let counts: Vec<u64> = results
+        .iter()
+        .map(|r| r.0["runs"].as_u64().unwrap())
+        .collect();
+    assert_eq!(counts, [3, 3, 2]);
+    assert!(results[1].1.contains("shard 1 of 3"), "{}", results[1].1);
+    assert!(results[2].1.contains("shard 2 of 3"), "{}", results[2].1);
+    assert!(
+        !shared.join("table1.md").exists(),
+        "a shard wrote the report"
+    );
+    lagrasp(&["report", shared.to_str().unwrap(), "--held-out", "4"]);
+
+    let own: Vec<_> = (0..3).map(|i| base.join(format!("own-{i}"))).collect();
+    finish(
+        own.iter()
+            .enumerate()
+            .map(|(i, d)| spawn_smoke(d, &["--shard", &format!("{i}/3")], &[]))
+            .collect(),
+    );
+    let merged = base.join("merged");
+    let mut args = vec!["report".to_string()];
+    args.extend(own.iter().map(|d| d.to_str().unwrap().to_string()));
+    args.extend(["--out", merged.to_str().unwrap(), "--held-out", "4"].map(String::from));
+    lagrasp(&args.iter().map(String::as_str).collect::<Vec<_>>());
+
+    for f in ["table1.md", "runs.md"] {
+        let want = std::fs::read_to_string(one.join(f)).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(shared.join(f)).unwrap(),
+            want,
+            "{f}, one folder"
+        );
+        assert_eq!(
+            std::fs::read_to_string(merged.join(f)).unwrap(),
+            want,
+            "{f}, merged"
+        );
+    }
+
+    // A second call of a shard redoes nothing; the plan shows every run done, in its shard.
+    let again = finish(vec![spawn_smoke(&shared, &["--shard", "1/3"], &[])]);
+    assert_eq!(again[0].0["skipped"], 3);
+    let plan = lagrasp(&[
+        "reproduce",
+        "--preset",
+        "smoke",
+        "--out",
+        shared.to_str().unwrap(),
+        "--plan",
+        "3",
+    ]);
+    assert_eq!(plan.matches(" done ").count(), 8, "{plan}");
+    assert!(
+        plan.contains("la-d1-s2") && plan.contains("shard 2:"),
+        "{plan}"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
