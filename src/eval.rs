@@ -9,7 +9,7 @@ use crate::gpu::ComputeDevice;
 use crate::policy::BaselinePolicy;
 use crate::render::Renderer;
 use crate::scene::SceneSpec;
-use crate::sim::VecEnv;
+use crate::sim::{StepOutcome, VecEnv};
 
 /// The policies `eval` and `render` run: a baseline, or a trained actor (its mean action) that
 /// sees only the camera frames.
@@ -206,5 +206,34 @@ mod tests {
         assert!(a.iter().any(|x| x[1] == 1.0) && a.iter().any(|x| x[1] < 0.9));
         let mean = a.iter().map(|x| x[0] as f64).sum::<f64>() / 64.0;
         assert!(mean.abs() < 0.15, "{mean}");
+    }
+}
+
+/// One episode of `policy` in one environment seeded with `seed`, recorded: its frames
+/// `[T + 1, 3, 32, 64]` (the first observation, then the one after each step; the last is the
+/// world as the episode ended, before the reset), the reward of the step before each frame (0
+/// for the first) and the last step's outcome.
+pub fn record_episode(
+    scene: &SceneSpec,
+    policy: &mut EvalPolicy,
+    seed: u64,
+    renderer: &mut Renderer,
+) -> anyhow::Result<(Vec<u8>, Vec<f32>, StepOutcome)> {
+    let mut env = VecEnv::new(scene, 1, seed, 1)?;
+    let (mut frames, mut rewards) = (Vec::new(), vec![0.0]);
+    let (mut actions, mut outs, mut frame) = (Vec::new(), Vec::new(), Vec::new());
+    env.render(renderer, &mut frames)?;
+    loop {
+        policy.act(&env, &mut actions)?;
+        env.step(&actions, &mut outs);
+        let o = outs[0];
+        rewards.push(o.reward);
+        if o.done {
+            env.render_final(renderer, &mut frame)?;
+            frames.extend_from_slice(&frame);
+            return Ok((frames, rewards, o));
+        }
+        env.render(renderer, &mut frame)?;
+        frames.extend_from_slice(&frame);
     }
 }

@@ -529,25 +529,32 @@ fn main() -> Result<()> {
             let dev = device.resolve()?;
             let mut renderer = Renderer::new(&dev, &scene)?;
             let mut frames = Vec::new();
+            let gif = out
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("gif"));
+            anyhow::ensure!(
+                episode || !gif,
+                "{}: a GIF is an episode's: add --episode",
+                out.display()
+            );
             let cols = if episode {
-                let mut env = VecEnv::new(&scene, 1, common.seed, 1)?;
                 let mut pol = EvalPolicy::parse(&policy, 1, common.seed, &scene, &dev)?;
-                let (mut actions, mut outs, mut frame) = (Vec::new(), Vec::new(), Vec::new());
-                loop {
-                    env.render(&mut renderer, &mut frame)?;
-                    frames.extend_from_slice(&frame);
-                    pol.act(&env, &mut actions)?;
-                    env.step(&actions, &mut outs);
-                    let o = outs[0];
-                    if o.done {
-                        env.render_final(&mut renderer, &mut frame)?;
-                        frames.extend_from_slice(&frame);
-                        eprintln!(
-                            "{policy} episode: {} steps, return {}, success {}, toppled {}",
-                            o.episode_steps, o.episode_return, o.success, o.toppled
-                        );
-                        break;
-                    }
+                let (f, rewards, o) =
+                    lagrasp::eval::record_episode(&scene, &mut pol, common.seed, &mut renderer)?;
+                frames = f;
+                eprintln!(
+                    "{policy} episode: {} steps, return {}, success {}, toppled {}",
+                    o.episode_steps, o.episode_return, o.success, o.toppled
+                );
+                if gif {
+                    lagrasp::render::save_episode_gif(&frames, &rewards, scale.max(1), &out)?;
+                    eprintln!(
+                        "wrote {} frame(s) to {} ({} renderer)",
+                        frames.len() / FRAME_LEN,
+                        out.display(),
+                        renderer.kind()
+                    );
+                    return Ok(());
                 }
                 8
             } else {

@@ -602,6 +602,22 @@ enum Outcome {
     Started,
 }
 
+/// The animated GIF of a finished run's final mean action: one episode on the first glass
+/// placement of the held-out master seed ([`crate::report::HELD_OUT_SEED`]), from frames only,
+/// bordered green on a grasp and red on a topple.
+pub const EPISODE_GIF: &str = "episode.gif";
+
+fn write_episode_gif(scene: &SceneSpec, dir: &Path) -> Result<()> {
+    let cpu = ComputeDevice::Cpu;
+    let spec = format!("checkpoint:{}", dir.display());
+    let seed = crate::report::HELD_OUT_SEED;
+    let mut policy = crate::eval::EvalPolicy::parse(&spec, 1, seed, scene, &cpu)?;
+    let mut renderer = crate::render::Renderer::new(&cpu, scene)?;
+    let (frames, rewards, _) =
+        crate::eval::record_episode(scene, &mut policy, seed, &mut renderer)?;
+    crate::render::save_episode_gif(&frames, &rewards, 4, &dir.join(EPISODE_GIF))
+}
+
 fn run_one(
     preset: &Preset,
     spec: &RunSpec,
@@ -611,6 +627,9 @@ fn run_one(
     verbose: bool,
 ) -> Result<Outcome> {
     if dir.join(DONE_FILE).exists() {
+        if !dir.join(EPISODE_GIF).exists() {
+            write_episode_gif(scene, dir)?;
+        }
         return Ok(Outcome::Skipped);
     }
     let resume = dir.join(CHECKPOINT_FILE).exists();
@@ -629,6 +648,7 @@ fn run_one(
         halt_after_checkpoint: None,
     };
     let summary = crate::train::run(cfg, scene, device, dir, &opts)?;
+    write_episode_gif(scene, dir)?;
     crate::checkpoint::write_atomic(
         dir.join(DONE_FILE),
         serde_json::to_string_pretty(&summary)?.as_bytes(),

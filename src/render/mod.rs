@@ -242,6 +242,69 @@ pub fn to_u8(v: f32) -> u8 {
     (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
 }
 
+/// The border colour of an episode GIF's frame: green after a step that earned a positive
+/// reward (a grasp), red after a negative one (a topple), grey otherwise.
+fn reward_colour(reward: f32) -> [u8; 4] {
+    if reward > 0.0 {
+        [40, 200, 60, 255]
+    } else if reward < 0.0 {
+        [220, 40, 40, 255]
+    } else {
+        [90, 90, 90, 255]
+    }
+}
+
+/// Writes an episode's frames `[N, 3, H, W]` as an animated GIF (atomically): each frame
+/// upscaled by `scale` inside a 3-pixel border whose colour is the reward of the step that led
+/// to it (`rewards[k]` for frame k; see [`reward_colour`]), 100 ms per frame, the last held for
+/// a second, looping.
+pub fn save_episode_gif(
+    frames: &[u8],
+    rewards: &[f32],
+    scale: usize,
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame, RgbaImage};
+    let n = frames.len() / FRAME_LEN;
+    anyhow::ensure!(n > 0, "no frames to write");
+    anyhow::ensure!(
+        rewards.len() == n,
+        "{n} frames but {} rewards",
+        rewards.len()
+    );
+    let (b, scale) = (3usize, scale.max(1));
+    let (w, h) = (FRAME_W * scale + 2 * b, FRAME_H * scale + 2 * b);
+    crate::checkpoint::write_atomic_with(path, |out| {
+        let mut enc = GifEncoder::new_with_speed(out, 10);
+        enc.set_repeat(Repeat::Infinite)?;
+        for (k, f) in frames.chunks_exact(FRAME_LEN).enumerate() {
+            let mut img =
+                RgbaImage::from_pixel(w as u32, h as u32, image::Rgba(reward_colour(rewards[k])));
+            for y in 0..FRAME_H * scale {
+                for x in 0..FRAME_W * scale {
+                    let i = (y / scale) * FRAME_W + x / scale;
+                    let px = [
+                        f[i],
+                        f[FRAME_W * FRAME_H + i],
+                        f[2 * FRAME_W * FRAME_H + i],
+                        255,
+                    ];
+                    img.put_pixel((b + x) as u32, (b + y) as u32, image::Rgba(px));
+                }
+            }
+            let ms = if k + 1 == n { 1000 } else { 100 };
+            enc.encode_frame(Frame::from_parts(
+                img,
+                0,
+                0,
+                Delay::from_numer_denom_ms(ms, 1),
+            ))?;
+        }
+        Ok(())
+    })
+}
+
 /// Writes frames `[N, 3, H, W]` as one PNG grid, each frame upscaled by `scale`.
 pub fn save_grid_png(
     frames: &[u8],
