@@ -164,7 +164,7 @@ fn int(field: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
 /// `v` finite and in `[lo, hi]`, else an error naming `field`.
 fn float(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
     ensure!(
-        v.is_finite() && v >= lo && v <= hi,
+        v.is_finite() && (lo..=hi).contains(&v),
         "field `{field}` = {v} is out of range: allowed [{lo}, {hi}]"
     );
     Ok(())
