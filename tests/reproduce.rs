@@ -89,7 +89,10 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
         assert_eq!(h["seed"], lagrasp::report::HELD_OUT_SEED, "{h}");
         // The GIF of its final mean action: 64x32 frames at 4x inside a 3-pixel border, one
         // per step and the first observation.
-        let gif = dir.join("runs").join(run).join(lagrasp::reproduce::EPISODE_GIF);
+        let gif = dir
+            .join("runs")
+            .join(run)
+            .join(lagrasp::reproduce::EPISODE_GIF);
         assert_eq!(png_size(&gif), (4 * 64 + 6, 4 * 32 + 6));
         let frames = image::AnimationDecoder::into_frames(
             image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
