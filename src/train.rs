@@ -488,9 +488,8 @@ impl Trainer {
             .with_context(|| format!("the config saved in {}", path.display()))?;
         st.check(&cfg)
             .with_context(|| format!("{}: the checkpoint disagrees with itself", path.display()))?;
-        cfg.memory()
-            .check()
-            .context("the config asks for more memory than there is")?;
+        // The buffers and networks are in memory already (decoded within the file's length);
+        // `VecEnv::restore` checks the worlds it is about to build.
         let threads = crate::sim::threads_or_all(cfg.threads);
         let env = VecEnv::restore(scene, &st.env, threads)
             .with_context(|| format!("cannot restore the worlds of {}", path.display()))?;

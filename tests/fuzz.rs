@@ -101,6 +101,29 @@ fn mutate_toml(text: &str, rng: &mut Pcg64) -> Vec<u8> {
     s.into_bytes()
 }
 
+/// What a mutation loop saw: mutants that loaded, and mutants refused with an error that names
+/// their file (checked as each is counted).
+#[derive(Default)]
+struct Tally {
+    accepted: usize,
+    refused: usize,
+}
+
+impl Tally {
+    fn refused(&mut self, file: &Path, e: anyhow::Error) {
+        self.refused += 1;
+        let e = format!("{e:#}");
+        assert!(e.contains(&file.display().to_string()), "unnamed file: {e}");
+    }
+
+    /// Prints the counts, and asserts each reached its minimum (the mutations reach both paths).
+    fn done(&self, accepted: usize, refused: usize) {
+        let (a, r) = (self.accepted, self.refused);
+        eprintln!("{a} accepted, {r} refused");
+        assert!(a > accepted && r > refused, "{a} accepted, {r} refused");
+    }
+}
+
 /// `f` must return, not panic; the panic's message and the input's file otherwise.
 fn no_panic<T>(what: &Path, f: impl FnOnce() -> T) -> T {
     match catch_unwind(AssertUnwindSafe(f)) {
@@ -120,7 +143,7 @@ fn no_panic<T>(what: &Path, f: impl FnOnce() -> T) -> T {
 fn mutated_scene_files_load_as_valid_scenes_or_errors() {
     let d = dir("scene");
     let mut rng = seed(19);
-    let (mut accepted, mut refused) = (0, 0);
+    let mut tally = Tally::default();
     for name in lagrasp::scene::EMBEDDED_SCENES.iter().map(|s| s.0) {
         let text = SceneSpec::embedded_toml(name).unwrap();
         for k in 0..700 {
@@ -128,7 +151,7 @@ fn mutated_scene_files_load_as_valid_scenes_or_errors() {
             std::fs::write(&p, mutate_toml(text, &mut rng)).unwrap();
             match no_panic(&p, || SceneSpec::load(&p)) {
                 Ok(scene) => {
-                    accepted += 1;
+                    tally.accepted += 1;
                     scene.validate().unwrap();
                     // An accepted scene builds a world that steps and renders.
                     no_panic(&p, || {
@@ -143,19 +166,11 @@ fn mutated_scene_files_load_as_valid_scenes_or_errors() {
                         env.render(&mut r, &mut frames).unwrap();
                     });
                 }
-                Err(e) => {
-                    refused += 1;
-                    let e = format!("{e:#}");
-                    assert!(e.contains(&p.display().to_string()), "unnamed file: {e}");
-                }
+                Err(e) => tally.refused(&p, e),
             }
         }
     }
-    eprintln!("{accepted} accepted, {refused} refused");
-    assert!(
-        accepted > 100 && refused > 100,
-        "{accepted} accepted, {refused} refused"
-    );
+    tally.done(100, 100);
 }
 
 #[test]
@@ -163,27 +178,19 @@ fn mutated_config_files_load_as_valid_configs_or_errors() {
     let d = dir("config");
     let text = TrainConfig::default().to_toml().unwrap();
     let mut rng = seed(20);
-    let (mut accepted, mut refused) = (0, 0);
+    let mut tally = Tally::default();
     for k in 0..3000 {
         let p = d.join(format!("config-{k}.toml"));
         std::fs::write(&p, mutate_toml(&text, &mut rng)).unwrap();
         match no_panic(&p, || TrainConfig::load(&p)) {
             Ok(cfg) => {
-                accepted += 1;
+                tally.accepted += 1;
                 cfg.validate().unwrap();
             }
-            Err(e) => {
-                refused += 1;
-                let e = format!("{e:#}");
-                assert!(e.contains(&p.display().to_string()), "unnamed file: {e}");
-            }
+            Err(e) => tally.refused(&p, e),
         }
     }
-    eprintln!("{accepted} accepted, {refused} refused");
-    assert!(
-        accepted > 100 && refused > 100,
-        "{accepted} accepted, {refused} refused"
-    );
+    tally.done(100, 100);
 }
 
 /// `bytes` (a checkpoint container) with its payload changed by one seeded mutation, and the
@@ -249,14 +256,14 @@ fn mutated_checkpoints_resume_as_valid_runs_or_errors() {
     let d = dir("ckpt");
     let p = d.join(CHECKPOINT_FILE);
     let mut rng = seed(21);
-    let (mut accepted, mut refused) = (0, 0);
+    let mut tally = Tally::default();
     for _ in 0..400 {
         std::fs::write(&p, mutate_payload(&good, &mut rng)).unwrap();
         match no_panic(&p, || {
             Trainer::resume(&p, &scene, &ComputeDevice::Cpu, Some(4))
         }) {
             Ok(mut t) => {
-                accepted += 1;
+                tally.accepted += 1;
                 // What was accepted also trains (or stops with an error, e.g. a NaN weight).
                 no_panic(&p, || {
                     for _ in 0..3 {
@@ -266,25 +273,16 @@ fn mutated_checkpoints_resume_as_valid_runs_or_errors() {
                     }
                 });
             }
-            Err(e) => {
-                refused += 1;
-                let e = format!("{e:#}");
-                assert!(e.contains(&p.display().to_string()), "unnamed file: {e}");
-            }
+            Err(e) => tally.refused(&p, e),
         }
     }
-    eprintln!("{accepted} accepted, {refused} refused");
-    assert!(
-        accepted > 10 && refused > 50,
-        "{accepted} accepted, {refused} refused"
-    );
+    tally.done(10, 50);
 
     let p = d.join(POLICY_FILE);
     for _ in 0..300 {
         std::fs::write(&p, mutate_payload(&policy, &mut rng)).unwrap();
         if let Err(e) = no_panic(&p, || lagrasp::train::load_policy(&d, &ComputeDevice::Cpu)) {
-            let e = format!("{e:#}");
-            assert!(e.contains(&p.display().to_string()), "unnamed file: {e}");
+            Tally::default().refused(&p, e);
         }
     }
 }
