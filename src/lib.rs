@@ -18,5 +18,6 @@ pub mod report;
 pub mod reproduce;
 pub mod scene;
 pub mod sim;
+pub mod tensorboard;
 pub mod train;
 pub mod world_model;

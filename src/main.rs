@@ -181,6 +181,10 @@ enum Cmd {
         /// 0: none.
         #[arg(long, default_value_t = lagrasp::report::HELD_OUT_EPISODES)]
         held_out: usize,
+        /// Also write the TensorBoard event files (DIR/tb/) of finished runs that have none
+        /// (runs of versions before session 12); `train` writes them as it runs.
+        #[arg(long)]
+        tensorboard: bool,
     },
     /// Train Deep ICAC (+ imagination) from pixels: Algorithm 2 over N environments.
     Train {
@@ -430,7 +434,13 @@ fn main() -> Result<()> {
             dirs,
             out,
             held_out,
+            tensorboard,
         } => {
+            if tensorboard {
+                for dir in lagrasp::report::tensorboard(&dirs)? {
+                    eprintln!("wrote {}", dir.join(lagrasp::tensorboard::TB_DIR).display());
+                }
+            }
             let out = out.unwrap_or_else(|| dirs[0].clone());
             let s = lagrasp::report::report(&dirs, &out, held_out)?;
             print!("{}", s.table);

@@ -213,6 +213,19 @@ pub fn load_runs(dirs: &[PathBuf], held_out_episodes: usize) -> Result<Vec<Run>>
     Ok(runs)
 }
 
+/// Writes the TensorBoard event file of every finished run under `dirs` (found as by
+/// [`load_runs`]) that has none ([`crate::tensorboard::write_if_missing`]); returns the run
+/// directories it wrote one for.
+pub fn tensorboard(dirs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut wrote = Vec::new();
+    for run in load_runs(dirs, 0)? {
+        if crate::tensorboard::write_if_missing(&run.dir, run.cfg.envs)? {
+            wrote.push(run.dir);
+        }
+    }
+    Ok(wrote)
+}
+
 /// The rows of a `metrics.csv` in episode order: ext_return, and the rest of [`Episode`].
 fn read_metrics(path: &Path) -> Result<(Vec<f64>, Vec<Episode>)> {
     let text =

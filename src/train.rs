@@ -947,12 +947,17 @@ pub fn read_csv_columns(path: &Path, text: &str, names: &[&str]) -> Result<Vec<V
         .collect()
 }
 
-/// CSV writers of a run directory.
+/// CSV writers of a run directory, and its TensorBoard event file ([`crate::tensorboard`]): a
+/// view of the CSV lines written, from [`RunFiles::start_tensorboard`] on.
 pub struct RunFiles {
     pub dir: PathBuf,
     metrics: BufWriter<File>,
     losses: BufWriter<File>,
     eval: BufWriter<File>,
+    tb: Option<(crate::tensorboard::EventWriter, crate::tensorboard::View)>,
+    /// The `metrics.csv` lines of the lockstep being logged (its events go out with its
+    /// `losses.csv` line).
+    lockstep: Vec<String>,
 }
 
 /// The header of `losses.csv`: one row per step that ended an episode. The means since the
@@ -987,6 +992,8 @@ impl RunFiles {
             losses: open("losses.csv", LOSSES_HEADER)?,
             eval: open("eval.csv", EVAL_HEADER)?,
             dir: dir.to_path_buf(),
+            tb: None,
+            lockstep: Vec::new(),
         };
         // The headers are in the files from the start (a run read before its first episode).
         files.flush()?;
@@ -1022,11 +1029,28 @@ impl RunFiles {
             losses: keep("losses.csv", losses_rows)?,
             eval: keep("eval.csv", eval_rows)?,
             dir: dir.to_path_buf(),
+            tb: None,
+            lockstep: Vec::new(),
         })
     }
 
+    /// Writes the run's TensorBoard event file afresh from the CSVs as they are now (see
+    /// [`crate::tensorboard::rebuild`]; a resume's rows past its checkpoint are already trimmed),
+    /// and from here on appends the events of every line written. `envs` is N; `origin` the Unix
+    /// time at which the run's training time was 0.
+    pub fn start_tensorboard(&mut self, envs: usize, origin: f64) -> Result<()> {
+        self.flush()?;
+        self.tb = Some(crate::tensorboard::rebuild(&self.dir, envs, origin)?);
+        self.lockstep.clear();
+        Ok(())
+    }
+
     pub fn episode(&mut self, r: &EpisodeRow) -> Result<()> {
-        writeln!(self.metrics, "{}", metrics_line(r))?;
+        let line = metrics_line(r);
+        writeln!(self.metrics, "{line}")?;
+        if self.tb.is_some() {
+            self.lockstep.push(line);
+        }
         Ok(())
     }
 
@@ -1044,10 +1068,15 @@ impl RunFiles {
         let rejected = t.imagination.rejected();
         let [rec, critic, latent_critic, actor, live, spread, cv] = t.losses.take_row();
         let threshold = t.world_model.threshold_sq();
-        writeln!(
-            self.losses,
+        let line = format!(
             "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv},{threshold},{targets},{model_steps},{rejected}"
-        )?;
+        );
+        writeln!(self.losses, "{line}")?;
+        if let Some((tb, view)) = &mut self.tb {
+            let ended: Vec<&str> = self.lockstep.iter().map(String::as_str).collect();
+            tb.write(&view.lockstep(&ended, &line)?)?;
+            self.lockstep.clear();
+        }
         Ok(())
     }
 
@@ -1058,18 +1087,26 @@ impl RunFiles {
         env_steps: u64,
         e: &crate::eval::EvalSummary,
     ) -> Result<()> {
-        writeln!(
-            self.eval,
+        let line = format!(
             "{episodes},{env_steps},{},{},{},{}",
             e.success_rate, e.topple_rate, e.mean_return, e.mean_steps
-        )?;
+        );
+        writeln!(self.eval, "{line}")?;
+        if let Some((tb, view)) = &mut self.tb {
+            tb.write(&view.eval(&line)?)?;
+        }
         Ok(())
     }
 
+    /// Flushes the CSVs and the event file (once per lockstep that ended an episode, so
+    /// TensorBoard shows a live run at least once per episode).
     pub fn flush(&mut self) -> Result<()> {
         self.metrics.flush()?;
         self.losses.flush()?;
         self.eval.flush()?;
+        if let Some((tb, _)) = &mut self.tb {
+            tb.flush()?;
+        }
         Ok(())
     }
 
@@ -1086,6 +1123,9 @@ impl RunFiles {
             f.get_ref()
                 .sync_data()
                 .with_context(|| format!("cannot sync {}", self.dir.join(name).display()))?;
+        }
+        if let Some((tb, _)) = &mut self.tb {
+            tb.sync()?;
         }
         Ok(())
     }
@@ -1215,6 +1255,8 @@ pub fn run(
             beyond.push((e, line));
         }
     }
+    // TensorBoard: the event file from the CSVs as they now stand, then live.
+    files.start_tensorboard(t.cfg.envs, crate::tensorboard::unix_now() - t.wall_s())?;
     let every = t.cfg.checkpoint_every;
     let mut next_ckpt = (t.episodes / every + 1) * every;
     let mut recent: Vec<bool> = Vec::new();
