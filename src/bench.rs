@@ -160,7 +160,8 @@ pub fn learner(
     seconds: f64,
     seed: u64,
 ) -> anyhow::Result<Vec<serde_json::Value>> {
-    use crate::agent::cacla::{CaclaConfig, LatentBatch, Learner, LearnerBackend, PixelBatch};
+    use crate::agent::cacla::{CaclaConfig, LatentBatch, PixelBatch};
+    use crate::agent::learner::{Learner, LearnerBackend};
     let threads = crate::sim::threads_or_all(0);
     let (env, _) = warmed_env(scene, batch, threads, seed, 3)?;
     let mut frames = Vec::new();
@@ -259,8 +260,8 @@ pub fn train(
         // A run's own state: its buffers, map, local models and networks as its checkpoint
         // left them, on its own scene and config.
         Some(dir) => {
-            let scene = SceneSpec::load(&dir.join(crate::train::SCENE_FILE))?;
-            let ckpt = dir.join(crate::train::CHECKPOINT_FILE);
+            let scene = SceneSpec::load(&dir.join(crate::run_dir::SCENE_FILE))?;
+            let ckpt = dir.join(crate::run_dir::CHECKPOINT_FILE);
             crate::train::Trainer::resume(&ckpt, &scene, device, None)?
         }
         // Fill: uniform random actions, no network update and no imagination, until B_pixel

@@ -4,7 +4,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::Serialize;
 
-use crate::agent::cacla::Learner;
+use crate::agent::learner::Learner;
 use crate::gpu::ComputeDevice;
 use crate::policy::BaselinePolicy;
 use crate::render::Renderer;
@@ -32,7 +32,7 @@ impl EvalPolicy {
         device: &ComputeDevice,
     ) -> anyhow::Result<Self> {
         if let Some(dir) = spec.strip_prefix("checkpoint:") {
-            let learner = crate::train::load_policy(std::path::Path::new(dir), device)?;
+            let learner = crate::run_dir::load_policy(std::path::Path::new(dir), device)?;
             return Ok(Self::Learned {
                 learner: Box::new(learner),
                 renderer: Box::new(Renderer::new(device, scene)?),

@@ -14,13 +14,14 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use serde::Serialize;
 
-use crate::agent::cacla::{CaclaConfig, Learner};
+use crate::agent::cacla::CaclaConfig;
 use crate::agent::cpu_learner::CpuLearner;
+use crate::agent::learner::Learner;
 use crate::gpu::ComputeDevice;
 use crate::render::Renderer;
+use crate::run_state::latent_health;
 use crate::scene::SceneSpec;
 use crate::sim::VecEnv;
-use crate::train::latent_health;
 
 /// What [`inspect`] measured over its frames.
 #[derive(Clone, Debug, Serialize)]

@@ -16,6 +16,8 @@ pub mod policy;
 pub mod render;
 pub mod report;
 pub mod reproduce;
+pub mod run_dir;
+pub mod run_state;
 pub mod scene;
 pub mod sim;
 pub mod tensorboard;

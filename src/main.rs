@@ -442,7 +442,8 @@ fn main() -> Result<()> {
                 }
             }
             let out = out.unwrap_or_else(|| dirs[0].clone());
-            let s = lagrasp::report::report(&dirs, &out, held_out)?;
+            let protocol = lagrasp::reproduce::Preset::of_report(&dirs, &out)?.protocol();
+            let s = lagrasp::report::report(&dirs, &out, &protocol, held_out)?;
             print!("{}", s.table);
             eprintln!(
                 "{} finished runs; wrote {}/table1.md, fig4.png, fig5.png",
@@ -486,7 +487,7 @@ fn main() -> Result<()> {
             // `train::run` checks against it).
             let saved = resume
                 .as_ref()
-                .map(|d| d.join(lagrasp::train::SCENE_FILE))
+                .map(|d| d.join(lagrasp::run_dir::SCENE_FILE))
                 .filter(|p| p.exists());
             let scene = SceneSpec::load_or_default(scene.as_deref().or(saved.as_deref()))?;
             let dev = device.resolve()?;
@@ -595,7 +596,7 @@ fn main() -> Result<()> {
             json,
         } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
-            let learner = lagrasp::train::load_policy(&run, &ComputeDevice::Cpu)?;
+            let learner = lagrasp::run_dir::load_policy(&run, &ComputeDevice::Cpu)?;
             let i = lagrasp::inspect::inspect(&learner, &scene, envs, steps, common.seed)?;
             if json {
                 println!("{}", serde_json::to_string(&i)?);

@@ -8,7 +8,13 @@ use std::sync::OnceLock;
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 
-use crate::report::Curve;
+/// One curve of a figure: at each x (an episode), the mean and std over seeds.
+pub struct Curve {
+    pub label: String,
+    pub x: Vec<f64>,
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
 
 const SIZE: (u32, u32) = (960, 560);
 /// Line colours (matplotlib's tab10), distinct on white.

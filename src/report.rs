@@ -24,9 +24,10 @@ use anyhow::{Context, Result};
 
 use crate::config::TrainConfig;
 use crate::imagination::ImaginationKind;
-use crate::reproduce::{Preset, DONE_FILE};
-pub use crate::train::Greedy;
-use crate::train::{read_csv_columns, read_greedy};
+use crate::plot::Curve;
+pub use crate::run_dir::Greedy;
+use crate::run_dir::DONE_FILE;
+use crate::run_dir::{read_csv_columns, read_greedy};
 
 /// The paper's Table I (10K episodes, 5 seeds): (learning speed, convergence) of Deep ICAC,
 /// + static imagination, + LA-imagination.
@@ -84,13 +85,13 @@ pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
             return Ok(Some(h));
         }
     }
-    let scene_file = dir.join(crate::train::SCENE_FILE);
-    if episodes == 0 || !dir.join(crate::train::POLICY_FILE).exists() || !scene_file.exists() {
+    let scene_file = dir.join(crate::run_dir::SCENE_FILE);
+    if episodes == 0 || !dir.join(crate::run_dir::POLICY_FILE).exists() || !scene_file.exists() {
         return Ok(None);
     }
     let scene = crate::scene::SceneSpec::load(&scene_file)?;
     let device = crate::gpu::ComputeDevice::Cpu;
-    let learner = crate::train::load_policy(dir, &device)?;
+    let learner = crate::run_dir::load_policy(dir, &device)?;
     let mut policy = crate::eval::EvalPolicy::Learned {
         learner: Box::new(learner),
         renderer: Box::new(crate::render::Renderer::new(&device, &scene)?),
@@ -637,14 +638,6 @@ fn rollout_depth(episodes: &[Episode]) -> String {
     )
 }
 
-/// One curve of a figure: at each x (an episode), the mean and std over seeds.
-pub struct Curve {
-    pub label: String,
-    pub x: Vec<f64>,
-    pub mean: Vec<f64>,
-    pub std: Vec<f64>,
-}
-
 /// The label of a curve of `seeds` runs.
 fn seeds_label(label: &str, seeds: usize) -> String {
     match seeds {
@@ -703,30 +696,27 @@ pub fn greedy_curve(label: &str, runs: &[&Run]) -> Option<Curve> {
 /// The figure of the Table I variants' greedy evaluations (not in the paper).
 pub const GREEDY_FIGURE: &str = "fig4-greedy.png";
 
+/// What a report takes from its protocol (`crate::reproduce::Preset::protocol`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Protocol {
+    /// D_max of Table I's static and LA rows.
+    pub d_max: usize,
+    /// Moving-average window of Fig. 4 and 5, in episodes.
+    pub smoothing: usize,
+    /// Episodes at the end over which convergence is measured (Table I).
+    pub convergence_window: usize,
+}
+
 /// Writes `table1.md`, `runs.md`, `fig4.png` and `fig5.png` into `out` from the finished runs
-/// under `dirs`, and [`GREEDY_FIGURE`] when the runs logged greedy evaluations.
-/// The D_max of Table I, the smoothing and the convergence window come from the first
-/// `preset.toml` found in `out`, then in `dirs` (what `reproduce` saved), else from the paper
-/// preset (said on stderr). Each run gets a [`held_out`] evaluation of `held_out_episodes`
-/// episodes (0: none), computed once and kept in its folder.
-pub fn report(dirs: &[PathBuf], out: &Path, held_out_episodes: usize) -> Result<ReportSummary> {
-    let found = std::iter::once(out)
-        .chain(dirs.iter().map(PathBuf::as_path))
-        .map(|d| d.join("preset.toml"))
-        .find(|p| p.exists());
-    let preset: Preset = match found {
-        Some(p) => {
-            let text = std::fs::read_to_string(&p)
-                .with_context(|| format!("cannot read {}", p.display()))?;
-            toml::from_str(&text).with_context(|| format!("invalid {}", p.display()))?
-        }
-        None => {
-            eprintln!(
-                "report: no preset.toml in the folders; smoothing and D_max of the paper preset"
-            );
-            Preset::paper()
-        }
-    };
+/// under `dirs`, and [`GREEDY_FIGURE`] when the runs logged greedy evaluations, for the
+/// `protocol` they ran. Each run gets a [`held_out`] evaluation of `held_out_episodes` episodes
+/// (0: none), computed once and kept in its folder.
+pub fn report(
+    dirs: &[PathBuf],
+    out: &Path,
+    protocol: &Protocol,
+    held_out_episodes: usize,
+) -> Result<ReportSummary> {
     let runs = load_runs(dirs, held_out_episodes)?;
     anyhow::ensure!(
         !runs.is_empty(),
@@ -737,11 +727,11 @@ pub fn report(dirs: &[PathBuf], out: &Path, held_out_episodes: usize) -> Result<
             .join(", ")
     );
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let table = table1(&runs, preset.d_max, preset.convergence_window);
+    let table = table1(&runs, protocol.d_max, protocol.convergence_window);
     crate::checkpoint::write_atomic(out.join("table1.md"), table.as_bytes())?;
     crate::checkpoint::write_atomic(
         out.join("runs.md"),
-        runs_table(&runs, preset.convergence_window).as_bytes(),
+        runs_table(&runs, protocol.convergence_window).as_bytes(),
     )?;
 
     let g = group(&runs);
@@ -756,25 +746,25 @@ pub fn report(dirs: &[PathBuf], out: &Path, held_out_episodes: usize) -> Result<
         let key = if v == "none" {
             none_key.clone()
         } else {
-            Some((v.to_string(), preset.d_max))
+            Some((v.to_string(), protocol.d_max))
         };
         if let Some(r) = key.and_then(|k| g.get(&k)) {
-            fig4.push(curve(&label(v), r, preset.smoothing));
+            fig4.push(curve(&label(v), r, protocol.smoothing));
             greedy.extend(greedy_curve(&label(v), r));
         }
     }
     let mut fig5 = Vec::new();
     if let Some(r) = none_key.as_ref().and_then(|k| g.get(k)) {
-        fig5.push(curve("Deep ICAC", r, preset.smoothing));
+        fig5.push(curve("Deep ICAC", r, protocol.smoothing));
     }
     for ((v, d), r) in &g {
         if v == "la" {
-            fig5.push(curve(&format!("LA, D_max = {d}"), r, preset.smoothing));
+            fig5.push(curve(&format!("LA, D_max = {d}"), r, protocol.smoothing));
         }
     }
     let title4 = format!(
         "Fig. 4: episode return, {}-episode moving average, mean ± 1 std",
-        preset.smoothing
+        protocol.smoothing
     );
     let y_return = "extrinsic return per episode";
     crate::plot::curves(&out.join("fig4.png"), &title4, y_return, &fig4)?;
@@ -788,7 +778,7 @@ pub fn report(dirs: &[PathBuf], out: &Path, held_out_episodes: usize) -> Result<
     }
     let title5 = format!(
         "Fig. 5: LA-imagination by D_max, {}-episode moving average",
-        preset.smoothing
+        protocol.smoothing
     );
     crate::plot::curves(&out.join("fig5.png"), &title5, y_return, &fig5)?;
     Ok(ReportSummary {

@@ -20,12 +20,10 @@ use serde::{Deserialize, Serialize};
 use crate::config::TrainConfig;
 use crate::gpu::ComputeDevice;
 use crate::imagination::ImaginationKind;
+use crate::run_dir::{CHECKPOINT_FILE, DONE_FILE};
 use crate::scene::SceneSpec;
-use crate::train::{RunOptions, CHECKPOINT_FILE};
+use crate::train::RunOptions;
 use crate::world_model::EMaxUnits;
-
-/// The marker a run writes when it finished (its [`crate::train::TrainSummary`]).
-pub const DONE_FILE: &str = "done.json";
 
 /// Which protocol `reproduce` runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -256,6 +254,38 @@ impl Preset {
         } == *other
     }
 
+    /// What a report of this protocol's runs takes from it.
+    pub fn protocol(&self) -> crate::report::Protocol {
+        crate::report::Protocol {
+            d_max: self.d_max,
+            smoothing: self.smoothing,
+            convergence_window: self.convergence_window,
+        }
+    }
+
+    /// The protocol of a report into `out` of the runs under `dirs`: the first `preset.toml`
+    /// found in `out`, then in `dirs` (what `reproduce` saved), else the paper preset's (said
+    /// on stderr).
+    pub fn of_report(dirs: &[std::path::PathBuf], out: &Path) -> Result<Self> {
+        let found = std::iter::once(out)
+            .chain(dirs.iter().map(std::path::PathBuf::as_path))
+            .map(|d| d.join("preset.toml"))
+            .find(|p| p.exists());
+        Ok(match found {
+            Some(p) => {
+                let text = std::fs::read_to_string(&p)
+                    .with_context(|| format!("cannot read {}", p.display()))?;
+                toml::from_str(&text).with_context(|| format!("invalid {}", p.display()))?
+            }
+            None => {
+                eprintln!(
+                    "report: no preset.toml in the folders; smoothing and D_max of the paper preset"
+                );
+                Self::paper()
+            }
+        })
+    }
+
     /// Episodes of each run's held-out evaluation in the report (issue 18): 200 placements, a
     /// few for the plumbing preset.
     pub fn held_out_episodes(&self) -> usize {
@@ -415,7 +445,7 @@ pub fn reproduce(
             preset.episodes
         );
     }
-    let saved_scene = out.join(crate::train::SCENE_FILE);
+    let saved_scene = out.join(crate::run_dir::SCENE_FILE);
     scene.ensure_saved_matches(
         &saved_scene,
         out,
@@ -494,7 +524,12 @@ pub fn reproduce(
     // A shard leaves the report to one `lagrasp report` after every shard (two shards must not
     // write the same table).
     if opts.shard.is_none() {
-        crate::report::report(&[out.to_path_buf()], out, preset.held_out_episodes())?;
+        crate::report::report(
+            &[out.to_path_buf()],
+            out,
+            &preset.protocol(),
+            preset.held_out_episodes(),
+        )?;
     }
     let mut s = summary.into_inner().unwrap_or_default();
     s.wall_s = t0.elapsed().as_secs_f64();

@@ -2,7 +2,7 @@
 //!
 //! The files are a view of the run's CSVs, not a second log: every event is made from a line of
 //! `metrics.csv`, `losses.csv` or `eval.csv` by the functions below, both while the run writes
-//! those lines ([`crate::train::RunFiles`]) and when [`rebuild`] writes the file again from the
+//! those lines ([`crate::run_dir::RunFiles`]) and when [`rebuild`] writes the file again from the
 //! CSVs (at every start and resume of a run, and by `lagrasp report --tensorboard` for runs of
 //! older versions). So the events equal the CSVs by construction, and a resumed run has no
 //! duplicate steps: its resume trims the CSVs to the checkpoint and rebuilds the event file from

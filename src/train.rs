@@ -18,166 +18,36 @@
 //! Architecture Invariant: this is the only module that wires sim, render, world model,
 //! imagination and the learner together.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::borrow::Cow;
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
-use crate::agent::cacla::{LatentBatch, Learner, LearnerBackend, PixelBatch};
+use crate::agent::cacla::{LatentBatch, PixelBatch};
+use crate::agent::learner::{Learner, LearnerBackend};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
 use crate::config::{TargetUpdates, TrainConfig};
 use crate::gpu::ComputeDevice;
 use crate::imagination::{Imagination, ImaginedTransition};
 use crate::render::{Renderer, FRAME_LEN};
+use crate::run_dir::{
+    lock_run_dir, metrics_line, read_beyond, read_greedy, save_policy, write_beyond, EpisodeRow,
+    LossesRow, RunFiles, BEYOND_FILE, CHECKPOINT_FILE, POLICY_FILE, SCENE_FILE,
+};
+use crate::run_state::{Losses, Running, TrainerState};
 use crate::scene::SceneSpec;
 use crate::sim::{env_seed, StepOutcome, VecEnv};
-use crate::world_model::{Action, Latent, StepInputs, WorldModel, LATENT_DIM as LATENT};
+use crate::world_model::intrinsic::IntrinsicBaseline;
+use crate::world_model::{Action, Latent, StepInputs, WorldModel};
 
 /// Salt of the trainer's own RNG stream (exploration noise and replay sampling).
 const TRAINER_SEED_SALT: u64 = 0x7472_6169_6e65_7231;
 /// The seed of the greedy evaluation's environments, the same for every run (not the run's
 /// seed: the evaluation's episodes are a fixed test set).
 pub const EVAL_SEED: u64 = 0x6576_616c_7365_7431;
-
-/// One finished episode, as written to `metrics.csv`.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
-pub struct EpisodeRow {
-    pub episode: usize,
-    pub env: usize,
-    pub ext_return: f32,
-    pub int_return: f32,
-    pub success: bool,
-    pub toppled: bool,
-    pub steps: u32,
-    /// Imagined transitions made during this episode.
-    pub imagined: usize,
-    pub itm_nodes: usize,
-    pub wall_s: f64,
-    /// Imagined rollouts of at least one step that started from this episode's real steps
-    /// (Algorithm 1, one per real step whose gate opened): `imagined / rollouts` is their mean
-    /// depth.
-    pub rollouts: usize,
-    /// Of those, the rollouts that reached D_max (the rest ended at the gate, at a predicted
-    /// terminal reward or at a non-finite prediction): how often the depth limit binds.
-    pub capped_rollouts: usize,
-}
-
-/// The running mean b of r_int over the last K real transitions
-/// ([`TrainConfig::intrinsic_centering`]).
-#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
-pub struct IntrinsicBaseline {
-    mean: f64,
-    seen: u64,
-}
-
-impl IntrinsicBaseline {
-    /// r_int − b, with b the mean before this transition; then b takes r_int in. `k = 0`: r_int.
-    pub fn centre(&mut self, r_int: f32, k: u64) -> f32 {
-        if k == 0 {
-            return r_int;
-        }
-        let centred = if self.seen == 0 {
-            0.0
-        } else {
-            r_int - self.mean as f32
-        };
-        self.seen += 1;
-        self.mean += (r_int as f64 - self.mean) / self.seen.min(k) as f64;
-        centred
-    }
-}
-
-/// Per-environment running totals of the current episode.
-#[derive(Clone, Default, serde::Serialize, serde::Deserialize)]
-struct Running {
-    int_return: f32,
-    imagined: usize,
-    rollouts: usize,
-    capped_rollouts: usize,
-}
-
-/// What `losses.csv` reports: sums over the steps since its last row (each row gives their
-/// means and starts a new window), and the update counts so far.
-#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
-pub struct Losses {
-    /// Σ L_rec, Σ L_critic of Eq. 5 over the window's pixel updates.
-    rec: f64,
-    critic: f64,
-    /// Σ of the latent critic loss and the CACLA actor loss over the window's latent updates.
-    latent_critic: f64,
-    actor: f64,
-    /// Σ over the window's steps of φ's live share, spread and relative spread (see
-    /// [`latent_health`]).
-    latent_live: f64,
-    latent_spread: f64,
-    latent_cv: f64,
-    /// Pixel updates, latent updates and steps in the window.
-    window_ae: u64,
-    window_latent: u64,
-    window_steps: u64,
-    /// Updates since the run began.
-    pub ae_updates: u64,
-    pub latent_updates: u64,
-    /// Polyak steps of the target networks since the run began (`target_updates`).
-    pub target_updates: u64,
-    /// Optimisation steps on the local models since the run began (`model_steps`).
-    pub model_steps: u64,
-}
-
-impl Losses {
-    /// The window's means, in `losses.csv`'s column order (an empty field where the window had
-    /// no update of that kind), and a new window.
-    fn take_row(&mut self) -> [String; 7] {
-        let mean = |sum: f64, n: u64| {
-            if n > 0 {
-                format!("{}", (sum / n as f64) as f32)
-            } else {
-                String::new()
-            }
-        };
-        let row = [
-            mean(self.rec, self.window_ae),
-            mean(self.critic, self.window_ae),
-            mean(self.latent_critic, self.window_latent),
-            mean(self.actor, self.window_latent),
-            mean(self.latent_live, self.window_steps),
-            mean(self.latent_spread, self.window_steps),
-            mean(self.latent_cv, self.window_steps),
-        ];
-        *self = Self {
-            ae_updates: self.ae_updates,
-            latent_updates: self.latent_updates,
-            target_updates: self.target_updates,
-            model_steps: self.model_steps,
-            ..Self::default()
-        };
-        row
-    }
-}
-
-/// How much state the latents of one step carry, as (live, spread, cv):
-/// - live: the share of φ's units that are > 0 in some environment (a ReLU unit at 0 for every
-///   input gets no gradient and stays dead);
-/// - spread: the mean over the units of their standard deviation across environments (0: the
-///   encoder maps every frame to the same φ, and nothing downstream can tell states apart);
-/// - cv: Σ_k std_k / Σ_k |mean_k|, the spread relative to φ's scale (a φ that is a large
-///   constant plus tiny variations has a cv near 0, however large its spread).
-pub fn latent_health(phi: &[Latent]) -> (f32, f32, f32) {
-    let n = phi.len().max(1) as f32;
-    let (mut live, mut spread, mut scale) = (0, 0.0, 0.0);
-    for k in 0..LATENT {
-        live += phi.iter().any(|p| p[k] > 0.0) as usize;
-        let m = phi.iter().map(|p| p[k]).sum::<f32>() / n;
-        spread += (phi.iter().map(|p| (p[k] - m).powi(2)).sum::<f32>() / n).sqrt();
-        scale += m.abs();
-    }
-    let cv = if scale > 0.0 { spread / scale } else { 0.0 };
-    (live as f32 / LATENT as f32, spread / LATENT as f32, cv)
-}
 
 /// Wall time of [`Trainer::step`]'s stages since the trainer was built or resumed (seconds;
 /// not checkpointed): where a step goes (`lagrasp bench train`).
@@ -239,144 +109,6 @@ pub struct Trainer {
     pub stages: StageTimes,
 }
 
-/// The checkpoint file of a run directory.
-pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
-/// The scene a run directory's run was trained on (written when the run starts; a resume on
-/// another scene is refused).
-pub const SCENE_FILE: &str = "scene.toml";
-/// Its kind in the checkpoint container (`crate::checkpoint`).
-const CHECKPOINT_KIND: &str = "trainer";
-
-/// The policy file of a run directory: the networks alone, small, for `eval` and `render`.
-pub const POLICY_FILE: &str = "policy.bin";
-
-/// The oldest checkpoint format version whose `policy.bin` layout is [`PolicyFile`]'s (versions
-/// 3 and 4 changed only the trainer's state), so `eval` reads the policies of older runs.
-const POLICY_SINCE_VERSION: u32 = 2;
-
-#[derive(serde::Serialize, serde::Deserialize)]
-struct PolicyFile {
-    cacla: crate::agent::cacla::CaclaConfig,
-    /// Flat networks: either learner loads them.
-    networks: crate::agent::cpu_learner::Networks,
-}
-
-/// The trained networks of the run in `dir` (its `policy.bin`), on `device`.
-pub fn load_policy(dir: &Path, device: &ComputeDevice) -> Result<Learner> {
-    let p = dir.join(POLICY_FILE);
-    let f: PolicyFile = crate::checkpoint::load_since(&p, "policy", POLICY_SINCE_VERSION)?;
-    let backend = LearnerBackend::for_device(device)?;
-    Learner::with_networks(f.cacla, &backend, &f.networks)
-        .with_context(|| format!("cannot restore the networks from {}", p.display()))
-}
-
-/// Everything a run needs to continue exactly where it stopped, borrowed for saving. The field
-/// order is the file's; [`TrainerState`] reads the same fields back.
-#[derive(serde::Serialize)]
-struct TrainerStateRef<'a> {
-    cfg: &'a TrainConfig,
-    env: Vec<crate::sim::WorldSnapshot>,
-    frames: &'a [u8],
-    learner: crate::agent::cacla::LearnerState,
-    world_model: &'a WorldModel,
-    imagination: &'a Imagination,
-    b_pixel: &'a PixelReplay,
-    b_latent: &'a LatentReplay,
-    action_rng: &'a Pcg64,
-    replay_rng: &'a Pcg64,
-    running: &'a [Running],
-    r_int_baseline: &'a IntrinsicBaseline,
-    ae_budget: f64,
-    latent_budget: f64,
-    env_steps: u64,
-    episodes: usize,
-    losses: &'a Losses,
-    wall_s: f64,
-    metrics_rows: u64,
-    losses_rows: u64,
-    eval_rows: u64,
-    eval_mark: u64,
-}
-
-#[derive(serde::Deserialize)]
-struct TrainerState {
-    cfg: TrainConfig,
-    env: Vec<crate::sim::WorldSnapshot>,
-    frames: Vec<u8>,
-    learner: crate::agent::cacla::LearnerState,
-    world_model: WorldModel,
-    imagination: Imagination,
-    b_pixel: PixelReplay,
-    b_latent: LatentReplay,
-    action_rng: Pcg64,
-    replay_rng: Pcg64,
-    running: Vec<Running>,
-    r_int_baseline: IntrinsicBaseline,
-    ae_budget: f64,
-    latent_budget: f64,
-    env_steps: u64,
-    episodes: usize,
-    losses: Losses,
-    wall_s: f64,
-    metrics_rows: u64,
-    losses_rows: u64,
-    eval_rows: u64,
-    eval_mark: u64,
-}
-
-impl TrainerState {
-    /// The checks a checkpoint's parts need beyond their own (each type checks itself when it is
-    /// decoded): their sizes agree with the config and the counters are in range, so nothing
-    /// later indexes past an array, loops without end or allocates wildly.
-    fn check(&self, cfg: &TrainConfig) -> Result<()> {
-        let n = cfg.envs;
-        anyhow::ensure!(
-            self.env.len() == n && self.frames.len() == n * FRAME_LEN && self.running.len() == n,
-            "it holds {} worlds, {} frames and {} episode totals for {n} environments",
-            self.env.len(),
-            self.frames.len() / FRAME_LEN,
-            self.running.len()
-        );
-        anyhow::ensure!(
-            self.imagination.matches(cfg.variant, &cfg.world_model, n),
-            "its imagination is not the config's (variant, D_max, σ or {n} environments)"
-        );
-        anyhow::ensure!(
-            self.world_model.config() == &cfg.world_model,
-            "its world model's config is not the run's"
-        );
-        anyhow::ensure!(
-            self.b_pixel.per.capacity() == cfg.pixel_buffer
-                && self.b_latent.per.capacity() == cfg.latent_buffer
-                && self.b_pixel.per.config() == &cfg.per
-                && self.b_latent.per.config() == &cfg.per,
-            "its replay buffers are not the config's (`pixel_buffer`, `latent_buffer`, `per`)"
-        );
-        // A budget is spent down below one update at the end of every step.
-        anyhow::ensure!(
-            (0.0..1.0).contains(&self.ae_budget) && (0.0..1.0).contains(&self.latent_budget),
-            "its update budgets ({}, {}) are out of range",
-            self.ae_budget,
-            self.latent_budget
-        );
-        anyhow::ensure!(
-            self.wall_s.is_finite()
-                && self.wall_s >= 0.0
-                && self.metrics_rows <= self.episodes as u64
-                && self.eval_rows <= self.episodes as u64
-                && self.eval_mark <= self.episodes as u64
-                && self.losses_rows <= self.env_steps,
-            "its counters disagree (episodes {}, env steps {}, rows {}/{}/{})",
-            self.episodes,
-            self.env_steps,
-            self.metrics_rows,
-            self.losses_rows,
-            self.eval_rows
-        );
-        Ok(())
-    }
-}
-
 impl Trainer {
     /// A fresh run: environments, renderer, networks, world model and buffers, all seeded.
     pub fn new(cfg: TrainConfig, scene: &SceneSpec, device: &ComputeDevice) -> Result<Self> {
@@ -434,40 +166,33 @@ impl Trainer {
     pub fn save(&self, path: &Path) -> Result<()> {
         let learner = self.learner.state()?;
         if let Some(dir) = path.parent() {
-            crate::checkpoint::save(
-                &dir.join(POLICY_FILE),
-                "policy",
-                &PolicyFile {
-                    cacla: self.cfg.cacla.clone(),
-                    networks: self.learner.networks(),
-                },
-            )?;
+            save_policy(dir, &self.cfg.cacla, self.learner.networks())?;
         }
-        let state = TrainerStateRef {
-            cfg: &self.cfg,
+        TrainerState {
+            cfg: Cow::Borrowed(&self.cfg),
             env: self.env.snapshots(),
-            frames: &self.frames,
+            frames: Cow::Borrowed(&self.frames),
             learner,
-            world_model: &self.world_model,
-            imagination: &self.imagination,
-            b_pixel: &self.b_pixel,
-            b_latent: &self.b_latent,
-            action_rng: &self.action_rng,
-            replay_rng: &self.replay_rng,
-            running: &self.running,
-            r_int_baseline: &self.r_int_baseline,
+            world_model: Cow::Borrowed(&self.world_model),
+            imagination: Cow::Borrowed(&self.imagination),
+            b_pixel: Cow::Borrowed(&self.b_pixel),
+            b_latent: Cow::Borrowed(&self.b_latent),
+            action_rng: Cow::Borrowed(&self.action_rng),
+            replay_rng: Cow::Borrowed(&self.replay_rng),
+            running: Cow::Borrowed(&self.running),
+            r_int_baseline: Cow::Borrowed(&self.r_int_baseline),
             ae_budget: self.ae_budget,
             latent_budget: self.latent_budget,
             env_steps: self.env_steps,
             episodes: self.episodes,
-            losses: &self.losses,
+            losses: Cow::Borrowed(&self.losses),
             wall_s: self.wall_s(),
             metrics_rows: self.metrics_rows,
             losses_rows: self.losses_rows,
             eval_rows: self.eval_rows,
             eval_mark: self.eval_mark,
-        };
-        crate::checkpoint::save(path, CHECKPOINT_KIND, &state)
+        }
+        .save(path)
     }
 
     /// A trainer continued from the checkpoint at `path` (its config is the one saved with it,
@@ -478,9 +203,9 @@ impl Trainer {
         device: &ComputeDevice,
         episodes: Option<usize>,
     ) -> Result<Self> {
-        let st: TrainerState = crate::checkpoint::load(path, CHECKPOINT_KIND)?;
+        let st = TrainerState::load(path)?;
         // Resolved before `episodes` changes: β's horizon stays the run's first target.
-        let mut cfg = st.cfg.clone().resolved();
+        let mut cfg = st.cfg.clone().into_owned().resolved();
         if let Some(e) = episodes {
             cfg.episodes = e;
         }
@@ -501,20 +226,20 @@ impl Trainer {
             env,
             renderer,
             learner,
-            world_model: st.world_model,
-            imagination: st.imagination,
-            b_pixel: st.b_pixel,
-            b_latent: st.b_latent,
-            action_rng: st.action_rng,
-            replay_rng: st.replay_rng,
-            frames: st.frames,
-            running: st.running,
-            r_int_baseline: st.r_int_baseline,
+            world_model: st.world_model.into_owned(),
+            imagination: st.imagination.into_owned(),
+            b_pixel: st.b_pixel.into_owned(),
+            b_latent: st.b_latent.into_owned(),
+            action_rng: st.action_rng.into_owned(),
+            replay_rng: st.replay_rng.into_owned(),
+            frames: st.frames.into_owned(),
+            running: st.running.into_owned(),
+            r_int_baseline: st.r_int_baseline.into_owned(),
             ae_budget: st.ae_budget,
             latent_budget: st.latent_budget,
             env_steps: st.env_steps,
             episodes: st.episodes,
-            losses: st.losses,
+            losses: st.losses.into_owned(),
             started: Instant::now(),
             wall_before: st.wall_s,
             metrics_rows: st.metrics_rows,
@@ -567,11 +292,7 @@ impl Trainer {
         };
         // 1. φ_t = f(s_t).
         let phi = self.learner.encode(&self.frames)?;
-        let (live, spread, cv) = latent_health(&phi);
-        self.losses.latent_live += live as f64;
-        self.losses.latent_spread += spread as f64;
-        self.losses.latent_cv += cv as f64;
-        self.losses.window_steps += 1;
+        self.losses.step_latents(&phi);
 
         // 2. a_t = clip(Ac(φ_t) + N(0, σ²)), or uniform during the first `random_steps`.
         let actions: Vec<Action> = if self.env_steps < self.cfg.random_steps {
@@ -775,10 +496,7 @@ impl Trainer {
             self.b_pixel.per.update(i, d);
         }
         self.update_target_after_update();
-        self.losses.rec += st.rec_loss as f64;
-        self.losses.critic += st.critic_loss as f64;
-        self.losses.window_ae += 1;
-        self.losses.ae_updates += 1;
+        self.losses.pixel_update(st.rec_loss, st.critic_loss);
         Ok(())
     }
 
@@ -810,10 +528,7 @@ impl Trainer {
             self.b_latent.per.update(i, d);
         }
         self.update_target_after_update();
-        self.losses.latent_critic += st.critic_loss as f64;
-        self.losses.actor += st.actor_loss as f64;
-        self.losses.window_latent += 1;
-        self.losses.latent_updates += 1;
+        self.losses.latent_update(st.critic_loss, st.actor_loss);
         Ok(())
     }
 
@@ -822,6 +537,22 @@ impl Trainer {
         if self.cfg.target_updates == TargetUpdates::PerUpdate {
             self.learner.update_target();
             self.losses.target_updates += 1;
+        }
+    }
+
+    /// The `losses.csv` row of this step: the counts so far and the window's means (a new
+    /// window starts).
+    pub fn losses_row(&mut self) -> LossesRow {
+        LossesRow {
+            env_steps: self.env_steps,
+            episodes: self.episodes,
+            ae_updates: self.losses.ae_updates,
+            latent_updates: self.losses.latent_updates,
+            target_updates: self.losses.target_updates,
+            model_steps: self.losses.model_steps,
+            imagined_rejected: self.imagination.rejected(),
+            itm_threshold: self.world_model.threshold_sq(),
+            means: self.losses.take_row(),
         }
     }
 
@@ -838,296 +569,6 @@ impl Trainer {
     /// Seconds of training so far (over every process of a resumed run).
     pub fn wall_s(&self) -> f64 {
         self.wall_before + self.started.elapsed().as_secs_f64()
-    }
-}
-
-/// The header of `metrics.csv`: one row per finished episode ([`EpisodeRow`]). `rollouts` and
-/// `capped_rollouts` were added in session 9, after the other columns; readers take columns by
-/// name, and older runs lack those two.
-pub const METRICS_HEADER: &str = "episode,env,ext_return,int_return,success,toppled,steps,imagined,itm_nodes,wall_s,rollouts,capped_rollouts";
-
-/// One `metrics.csv` row.
-fn metrics_line(r: &EpisodeRow) -> String {
-    format!(
-        "{},{},{},{},{},{},{},{},{},{:.3},{},{}",
-        r.episode,
-        r.env,
-        r.ext_return,
-        r.int_return,
-        r.success as u8,
-        r.toppled as u8,
-        r.steps,
-        r.imagined,
-        r.itm_nodes,
-        r.wall_s,
-        r.rollouts,
-        r.capped_rollouts
-    )
-}
-
-/// The `metrics.csv` rows (no header) of episodes that ended in a run's last lockstep past its
-/// target. They are not in `metrics.csv`, whose rows are the target's episodes; a resume that
-/// raises the target logs those below the new one first.
-pub const BEYOND_FILE: &str = "beyond.csv";
-
-/// The rows of `dir`'s [`BEYOND_FILE`] (none when absent), each with its episode index.
-fn read_beyond(dir: &Path) -> Result<Vec<(usize, String)>> {
-    let p = dir.join(BEYOND_FILE);
-    if !p.exists() {
-        return Ok(Vec::new());
-    }
-    let text =
-        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
-    text.lines()
-        .filter(|l| !l.is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            let e = l
-                .split(',')
-                .next()
-                .and_then(|f| f.parse().ok())
-                .with_context(|| format!("{} line {}: no episode index", p.display(), i + 1))?;
-            Ok((e, l.to_string()))
-        })
-        .collect()
-}
-
-/// One `eval.csv` row: the mean action's episodes after `episodes` training episodes.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Greedy {
-    pub episodes: f64,
-    pub success_rate: f64,
-    pub mean_return: f64,
-}
-
-/// The rows of an `eval.csv` (none when the file is absent: runs of older versions).
-pub fn read_greedy(path: &Path) -> Result<Vec<Greedy>> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(Vec::new());
-    };
-    let rows = read_csv_columns(path, &text, &["episodes", "success_rate", "mean_return"])?;
-    Ok(rows
-        .into_iter()
-        .map(|v| Greedy {
-            episodes: v[0],
-            success_rate: v[1],
-            mean_return: v[2],
-        })
-        .collect())
-}
-
-/// The numeric columns `names` (found by the header's names) of every non-empty data row of
-/// the CSV `text` read from `path`, in file order. Errors name the file and the missing column,
-/// or the line and field that does not parse.
-pub fn read_csv_columns(path: &Path, text: &str, names: &[&str]) -> Result<Vec<Vec<f64>>> {
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let c = names
-        .iter()
-        .map(|name| {
-            header
-                .iter()
-                .position(|h| h == name)
-                .with_context(|| format!("{} has no `{name}` column", path.display()))
-        })
-        .collect::<Result<Vec<usize>>>()?;
-    lines
-        .enumerate()
-        .filter(|(_, l)| !l.is_empty())
-        .map(|(i, line)| {
-            let f: Vec<&str> = line.split(',').collect();
-            c.iter()
-                .map(|&k| {
-                    f.get(k).and_then(|v| v.parse().ok()).with_context(|| {
-                        format!("{} line {}: bad field {}", path.display(), i + 2, k + 1)
-                    })
-                })
-                .collect()
-        })
-        .collect()
-}
-
-/// CSV writers of a run directory, and its TensorBoard event file ([`crate::tensorboard`]): a
-/// view of the CSV lines written, from [`RunFiles::start_tensorboard`] on.
-pub struct RunFiles {
-    pub dir: PathBuf,
-    metrics: BufWriter<File>,
-    losses: BufWriter<File>,
-    eval: BufWriter<File>,
-    tb: Option<(crate::tensorboard::EventWriter, crate::tensorboard::View)>,
-    /// The `metrics.csv` lines of the lockstep being logged (its events go out with its
-    /// `losses.csv` line).
-    lockstep: Vec<String>,
-}
-
-/// The header of `losses.csv`: one row per step that ended an episode. The means since the
-/// previous row of the losses and of φ's health, the counts since the run began of pixel and
-/// latent updates, target updates (`target_updates`), local-model steps (`model_steps`) and
-/// imagined rollouts ended at a step that was not stored (`imagined_rejected`: φ̂ or r̂ not
-/// finite, or φ̂ matched no node), and the ITM threshold. The last three were added in
-/// session 10; readers take columns by name.
-pub const LOSSES_HEADER: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected";
-
-/// The header of `eval.csv`: one row per greedy evaluation (`eval_every`), after `episodes`
-/// training episodes and `env_steps` environment steps.
-pub const EVAL_HEADER: &str = "episodes,env_steps,success_rate,topple_rate,mean_return,mean_steps";
-
-impl RunFiles {
-    /// Creates `dir` and writes `config.toml`, and the headers of `metrics.csv`, `losses.csv`
-    /// and `eval.csv`.
-    pub fn create(dir: &Path, cfg: &TrainConfig) -> Result<Self> {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
-        crate::checkpoint::write_atomic(dir.join("config.toml"), cfg.to_toml()?.as_bytes())?;
-        let open = |name: &str, header: &str| -> Result<BufWriter<File>> {
-            let p = dir.join(name);
-            let mut f = BufWriter::new(
-                File::create(&p).with_context(|| format!("cannot create {}", p.display()))?,
-            );
-            writeln!(f, "{header}")?;
-            Ok(f)
-        };
-        let mut files = Self {
-            metrics: open("metrics.csv", METRICS_HEADER)?,
-            losses: open("losses.csv", LOSSES_HEADER)?,
-            eval: open("eval.csv", EVAL_HEADER)?,
-            dir: dir.to_path_buf(),
-            tb: None,
-            lockstep: Vec::new(),
-        };
-        // The headers are in the files from the start (a run read before its first episode).
-        files.flush()?;
-        Ok(files)
-    }
-
-    /// Reopens the files of a run being resumed, keeping the header and the first
-    /// `metrics_rows` / `losses_rows` / `eval_rows` rows (rows written after the checkpoint are
-    /// redone).
-    pub fn reopen(dir: &Path, metrics_rows: u64, losses_rows: u64, eval_rows: u64) -> Result<Self> {
-        let keep = |name: &str, rows: u64| -> Result<BufWriter<File>> {
-            let p = dir.join(name);
-            let text = std::fs::read_to_string(&p)
-                .with_context(|| format!("cannot read {} to resume", p.display()))?;
-            let kept: Vec<&str> = text.lines().take(rows as usize + 1).collect();
-            anyhow::ensure!(
-                kept.len() == rows as usize + 1,
-                "{} has {} rows, but the checkpoint counted {rows}",
-                p.display(),
-                kept.len().saturating_sub(1)
-            );
-            let mut body = kept.join("\n");
-            body.push('\n');
-            crate::checkpoint::write_atomic(&p, body.as_bytes())?;
-            let f = std::fs::OpenOptions::new()
-                .append(true)
-                .open(&p)
-                .with_context(|| format!("cannot reopen {}", p.display()))?;
-            Ok(BufWriter::new(f))
-        };
-        Ok(Self {
-            metrics: keep("metrics.csv", metrics_rows)?,
-            losses: keep("losses.csv", losses_rows)?,
-            eval: keep("eval.csv", eval_rows)?,
-            dir: dir.to_path_buf(),
-            tb: None,
-            lockstep: Vec::new(),
-        })
-    }
-
-    /// Writes the run's TensorBoard event file afresh from the CSVs as they are now (see
-    /// [`crate::tensorboard::rebuild`]; a resume's rows past its checkpoint are already trimmed),
-    /// and from here on appends the events of every line written. `envs` is N; `origin` the Unix
-    /// time at which the run's training time was 0.
-    pub fn start_tensorboard(&mut self, envs: usize, origin: f64) -> Result<()> {
-        self.flush()?;
-        self.tb = Some(crate::tensorboard::rebuild(&self.dir, envs, origin)?);
-        self.lockstep.clear();
-        Ok(())
-    }
-
-    pub fn episode(&mut self, r: &EpisodeRow) -> Result<()> {
-        let line = metrics_line(r);
-        writeln!(self.metrics, "{line}")?;
-        if self.tb.is_some() {
-            self.lockstep.push(line);
-        }
-        Ok(())
-    }
-
-    /// A `metrics.csv` row kept from an earlier call (see [`BEYOND_FILE`]).
-    fn episode_line(&mut self, line: &str) -> Result<()> {
-        writeln!(self.metrics, "{line}")?;
-        Ok(())
-    }
-
-    /// One `losses.csv` row: the means over the steps since the previous row (and a new window).
-    pub fn losses(&mut self, t: &mut Trainer) -> Result<()> {
-        let (env_steps, episodes) = (t.env_steps, t.episodes);
-        let (ae, latent) = (t.losses.ae_updates, t.losses.latent_updates);
-        let (targets, model_steps) = (t.losses.target_updates, t.losses.model_steps);
-        let rejected = t.imagination.rejected();
-        let [rec, critic, latent_critic, actor, live, spread, cv] = t.losses.take_row();
-        let threshold = t.world_model.threshold_sq();
-        let line = format!(
-            "{env_steps},{episodes},{rec},{critic},{latent_critic},{actor},{ae},{latent},{live},{spread},{cv},{threshold},{targets},{model_steps},{rejected}"
-        );
-        writeln!(self.losses, "{line}")?;
-        if let Some((tb, view)) = &mut self.tb {
-            let ended: Vec<&str> = self.lockstep.iter().map(String::as_str).collect();
-            tb.write(&view.lockstep(&ended, &line)?)?;
-            self.lockstep.clear();
-        }
-        Ok(())
-    }
-
-    /// One `eval.csv` row.
-    pub fn eval(
-        &mut self,
-        episodes: usize,
-        env_steps: u64,
-        e: &crate::eval::EvalSummary,
-    ) -> Result<()> {
-        let line = format!(
-            "{episodes},{env_steps},{},{},{},{}",
-            e.success_rate, e.topple_rate, e.mean_return, e.mean_steps
-        );
-        writeln!(self.eval, "{line}")?;
-        if let Some((tb, view)) = &mut self.tb {
-            tb.write(&view.eval(&line)?)?;
-        }
-        Ok(())
-    }
-
-    /// Flushes the CSVs and the event file (once per lockstep that ended an episode, so
-    /// TensorBoard shows a live run at least once per episode).
-    pub fn flush(&mut self) -> Result<()> {
-        self.metrics.flush()?;
-        self.losses.flush()?;
-        self.eval.flush()?;
-        if let Some((tb, _)) = &mut self.tb {
-            tb.flush()?;
-        }
-        Ok(())
-    }
-
-    /// [`RunFiles::flush`], then fsync of the three files: what a checkpoint about to be written
-    /// counts is on disk before it (a crash of the machine, not only of the process, loses no
-    /// counted row).
-    pub fn sync(&mut self) -> Result<()> {
-        self.flush()?;
-        for (name, f) in [
-            ("metrics.csv", &self.metrics),
-            ("losses.csv", &self.losses),
-            ("eval.csv", &self.eval),
-        ] {
-            f.get_ref()
-                .sync_data()
-                .with_context(|| format!("cannot sync {}", self.dir.join(name).display()))?;
-        }
-        if let Some((tb, _)) = &mut self.tb {
-            tb.sync()?;
-        }
-        Ok(())
     }
 }
 
@@ -1275,7 +716,7 @@ pub fn run(
         if rows.is_empty() {
             continue;
         }
-        files.losses(&mut t)?;
+        files.losses(&t.losses_row())?;
         t.losses_rows += 1;
         let every_eval = t.cfg.eval_every as u64;
         if every_eval > 0 && t.episodes as u64 / every_eval > t.eval_mark / every_eval {
@@ -1283,7 +724,8 @@ pub fn run(
             // evaluation, at the last of them).
             t.eval_mark = t.episodes as u64 / every_eval * every_eval;
             let e = t.greedy_eval(scene)?;
-            files.eval(t.eval_mark as usize, t.env_steps, &e)?;
+            let rates = [e.success_rate, e.topple_rate, e.mean_return, e.mean_steps];
+            files.eval(t.eval_mark as usize, t.env_steps, rates)?;
             t.eval_rows += 1;
             greedy = Some(e.success_rate);
         }
@@ -1311,43 +753,8 @@ pub fn run(
     bar.finish();
     files.sync()?;
     t.save(&ckpt)?;
-    let beyond_path = out.join(BEYOND_FILE);
-    if beyond.is_empty() {
-        crate::checkpoint::remove_if_exists(&beyond_path)?;
-    } else {
-        beyond.sort_by_key(|b| b.0);
-        let text: String = beyond.iter().map(|b| format!("{}\n", b.1)).collect();
-        crate::checkpoint::write_atomic(&beyond_path, text.as_bytes())?;
-    }
+    write_beyond(out, beyond)?;
     summary(&t, out)
-}
-
-/// The lock file of a run directory (see [`lock_run_dir`]).
-pub const LOCK_FILE: &str = ".lock";
-
-/// Takes the run directory `dir` for this process: an exclusive lock on `dir/.lock`, held while
-/// the returned file lives and released by the OS when the process ends, however it ends. A
-/// second process on the same directory (a resume while the killed run's wrapper still runs it,
-/// a repeated command) is refused instead of interleaving its rows with the first's.
-pub fn lock_run_dir(dir: &Path) -> Result<File> {
-    let p = dir.join(LOCK_FILE);
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&p)
-        .with_context(|| format!("cannot open the lock file {}", p.display()))?;
-    match f.try_lock() {
-        Ok(()) => Ok(f),
-        Err(std::fs::TryLockError::WouldBlock) => bail!(
-            "{} is in use by another lagrasp process (it holds {}); wait for it or stop it",
-            dir.display(),
-            p.display()
-        ),
-        Err(std::fs::TryLockError::Error(e)) => {
-            Err(e).with_context(|| format!("cannot lock {}", p.display()))
-        }
-    }
 }
 
 /// The summary of a run, from its `metrics.csv` (so a resumed run counts every episode).
@@ -1380,59 +787,4 @@ fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
         success_rate: successes as f64 / n.max(1) as f64,
         itm_nodes: t.world_model.nodes(),
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_intrinsic_baseline_is_the_running_mean_then_exponential() {
-        let mut b = IntrinsicBaseline::default();
-        assert_eq!(b.centre(0.7, 0), 0.7, "k = 0 keeps r_int");
-        // k = 2: the first value has no baseline yet; then the exact mean of the first 2, then
-        // b += (r − b) / 2.
-        assert_eq!(b.centre(0.4, 2), 0.0);
-        assert!((b.centre(0.2, 2) - (0.2 - 0.4)).abs() < 1e-7);
-        assert!((b.mean - 0.3).abs() < 1e-6);
-        assert!((b.centre(0.9, 2) - (0.9 - 0.3)).abs() < 1e-7);
-        assert!((b.mean - 0.6).abs() < 1e-6);
-    }
-
-    #[test]
-    fn latent_health_counts_live_units_and_spread() {
-        let mut a = [0.0; LATENT];
-        let mut b = [0.0; LATENT];
-        // Unit 0 is 1 in both (alive, no spread); unit 1 is 0 and 2 (alive, std 1).
-        a[0] = 1.0;
-        b[0] = 1.0;
-        b[1] = 2.0;
-        let (live, spread, cv) = latent_health(&[a, b]);
-        assert_eq!(live, 2.0 / LATENT as f32);
-        assert!((spread - 1.0 / LATENT as f32).abs() < 1e-7, "{spread}");
-        // Σ std = 1 over Σ |mean| = 1 + 1.
-        assert!((cv - 0.5).abs() < 1e-7, "{cv}");
-        // The same φ for every frame: no state at all.
-        assert_eq!(latent_health(&[a, a, a]).1, 0.0);
-        assert_eq!(latent_health(&[a, a, a]).2, 0.0);
-    }
-
-    #[test]
-    fn a_losses_row_is_the_window_mean_and_starts_a_new_window() {
-        let mut l = Losses::default();
-        for x in [1.0, 3.0] {
-            l.rec += x;
-            l.critic += 2.0 * x;
-            l.window_ae += 1;
-            l.ae_updates += 1;
-        }
-        l.latent_live += 0.5;
-        l.window_steps += 1;
-        let row = l.take_row();
-        assert_eq!(row[..2], ["2".to_string(), "4".to_string()]);
-        assert_eq!(row[2], "", "no latent update in the window");
-        assert_eq!(row[4], "0.5");
-        assert_eq!(l.ae_updates, 2, "the totals carry on");
-        assert_eq!(l.take_row()[0], "", "the next window is empty");
-    }
 }

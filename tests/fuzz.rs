@@ -231,7 +231,8 @@ fn mutate_payload(bytes: &[u8], rng: &mut Pcg64) -> Vec<u8> {
 
 #[test]
 fn mutated_checkpoints_resume_as_valid_runs_or_errors() {
-    use lagrasp::train::{Trainer, CHECKPOINT_FILE, POLICY_FILE};
+    use lagrasp::run_dir::{CHECKPOINT_FILE, POLICY_FILE};
+    use lagrasp::train::Trainer;
     let run = dir("ckpt-run");
     let cfg = TrainConfig {
         seed: 5,
@@ -281,7 +282,9 @@ fn mutated_checkpoints_resume_as_valid_runs_or_errors() {
     let p = d.join(POLICY_FILE);
     for _ in 0..300 {
         std::fs::write(&p, mutate_payload(&policy, &mut rng)).unwrap();
-        if let Err(e) = no_panic(&p, || lagrasp::train::load_policy(&d, &ComputeDevice::Cpu)) {
+        if let Err(e) = no_panic(&p, || {
+            lagrasp::run_dir::load_policy(&d, &ComputeDevice::Cpu)
+        }) {
             Tally::default().refused(&p, e);
         }
     }

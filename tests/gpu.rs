@@ -305,7 +305,7 @@ fn gpu_learner_equals_the_cpu_learner() {
     let Some(ctx) = gpu("gpu_learner_equals_the_cpu_learner") else {
         return;
     };
-    let backend = lagrasp::agent::cacla::LearnerBackend::Burn(ctx.burn_device().unwrap());
+    let backend = lagrasp::agent::learner::LearnerBackend::Burn(ctx.burn_device().unwrap());
     let p = common::learner_parity(backend, 4, 2);
     eprintln!("cpu vs burn-wgpu ({}): {p:?}", ctx.info.name);
     p.assert_agrees();

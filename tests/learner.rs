@@ -4,7 +4,7 @@
 
 mod common;
 
-use lagrasp::agent::cacla::LearnerBackend;
+use lagrasp::agent::learner::LearnerBackend;
 
 #[test]
 fn the_cpu_learner_computes_what_burn_computes() {
@@ -36,7 +36,7 @@ fn the_cpu_learner_is_bit_identical_on_1_and_2_threads() {
             .unwrap();
         pool.install(|| {
             let mut l =
-                lagrasp::agent::cacla::Learner::new(Default::default(), &LearnerBackend::Cpu, 5)
+                lagrasp::agent::learner::Learner::new(Default::default(), &LearnerBackend::Cpu, 5)
                     .unwrap();
             let frames = common::frames(20);
             let n = 20;

@@ -365,7 +365,7 @@ fn a_run_and_its_resume_write_the_events_of_their_csvs() {
 
     // `report --tensorboard` writes the same events for a finished run that has none.
     std::fs::remove_dir_all(through.join("tb")).unwrap();
-    std::fs::write(through.join(lagrasp::reproduce::DONE_FILE), "{}").unwrap();
+    std::fs::write(through.join(lagrasp::run_dir::DONE_FILE), "{}").unwrap();
     let wrote = lagrasp::report::tensorboard(std::slice::from_ref(&through)).unwrap();
     assert_eq!(wrote, vec![through.clone()]);
     assert_eq!(series(&run_events(&through)), got);

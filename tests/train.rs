@@ -3,8 +3,9 @@
 use lagrasp::config::TrainConfig;
 use lagrasp::gpu::ComputeDevice;
 use lagrasp::imagination::ImaginationKind;
+use lagrasp::run_dir::CHECKPOINT_FILE;
 use lagrasp::scene::SceneSpec;
-use lagrasp::train::{RunOptions, CHECKPOINT_FILE};
+use lagrasp::train::RunOptions;
 
 /// A small, fast configuration: the paper's networks and world model, fewer pixel updates.
 pub fn small_config(seed: u64) -> TrainConfig {
@@ -67,7 +68,10 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     );
     assert_eq!(back, cfg.clone().resolved());
     let header = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    assert_eq!(header.lines().next(), Some(lagrasp::train::METRICS_HEADER));
+    assert_eq!(
+        header.lines().next(),
+        Some(lagrasp::run_dir::METRICS_HEADER)
+    );
     let rows = read_csv(&dir.join("metrics.csv"));
     assert_eq!(rows.len(), 8);
     let d_max = cfg.world_model.d_max as u64;
@@ -162,7 +166,7 @@ fn resume_continues_exactly_where_the_run_stopped() {
     };
     // The run saved its scene; resuming it on another is refused, naming the saved file.
     assert_eq!(
-        SceneSpec::load(&b.join(lagrasp::train::SCENE_FILE)).unwrap(),
+        SceneSpec::load(&b.join(lagrasp::run_dir::SCENE_FILE)).unwrap(),
         sc
     );
     let other = SceneSpec::embedded("nico_grasp_author").unwrap();
@@ -369,7 +373,7 @@ fn raising_a_finished_runs_target_loses_no_episode() {
             lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &RunOptions::default()).unwrap();
             let first = read_csv(&dir.join("metrics.csv"));
             assert_eq!(first.len(), 7);
-            let text = std::fs::read_to_string(dir.join(lagrasp::train::BEYOND_FILE)).ok()?;
+            let text = std::fs::read_to_string(dir.join(lagrasp::run_dir::BEYOND_FILE)).ok()?;
             let beyond: Vec<Vec<String>> = text
                 .lines()
                 .map(|l| l.split(',').map(str::to_string).collect())
@@ -551,7 +555,7 @@ fn a_run_directory_is_never_overwritten_or_shared_by_accident() {
         first
     );
 
-    let lock = lagrasp::train::lock_run_dir(&dir).unwrap();
+    let lock = lagrasp::run_dir::lock_run_dir(&dir).unwrap();
     let e = lagrasp::train::run(cfg, &sc, &dev, &dir, &resumed).unwrap_err();
     assert!(format!("{e:#}").contains("in use by another"), "{e:#}");
     drop(lock);

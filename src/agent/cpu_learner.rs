@@ -798,7 +798,7 @@ impl CpuLearner {
     /// How alive the encoder is on `frames`, in one encoding pass: the share of each conv
     /// layer's channels that are > 0 somewhere in some frame (a channel at 0 for every input
     /// gets no gradient through its ReLU and stays dead), and φ of each frame (for
-    /// [`crate::train::latent_health`]).
+    /// [`crate::run_state::latent_health`]).
     pub fn encoder_activity(&self, frames: &[u8]) -> EncoderActivity {
         let (simd, net) = (self.simd, &self.nets.net);
         let mut wk = EncWork::new();
@@ -849,7 +849,7 @@ impl CpuLearner {
             .collect()
     }
 
-    /// One Adam step of Eq. 5 on a pixel minibatch (see [`super::cacla::Learner::pixel_update`]).
+    /// One Adam step of Eq. 5 on a pixel minibatch (see [`super::learner::Learner::pixel_update`]).
     pub fn pixel_update(&mut self, b: &PixelBatch) -> Result<UpdateStats> {
         let n = b.r.len();
         assert_eq!(b.s.len(), n * FRAME_LEN);

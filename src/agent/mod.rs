@@ -5,5 +5,6 @@ pub mod burn_learner;
 pub mod cacla;
 pub mod conv;
 pub mod cpu_learner;
+pub mod learner;
 pub mod nets;
 pub mod replay;

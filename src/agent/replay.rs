@@ -320,7 +320,7 @@ pub const PIXEL_TRANSITION_BYTES: u64 = 2 * FRAME_LEN as u64 + 8 + 4 + 1 + PER_S
 /// B_pixel: (s, a, r, s′, terminal), frames as u8.
 ///
 /// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `pixel-replay`), frames as raw bytes.
-#[derive(Serialize, Deserialize)]
+#[derive(Clone, Serialize, Deserialize)]
 #[serde(try_from = "PixelReplayData")]
 pub struct PixelReplay {
     pub per: Prioritizer,
@@ -483,7 +483,7 @@ pub struct LatentTransition {
 /// B_latent: latent transitions, real and imagined.
 ///
 /// Checkpointable ([`crate::checkpoint::Checkpoint`], kind `latent-replay`).
-#[derive(Serialize, Deserialize)]
+#[derive(Clone, Serialize, Deserialize)]
 #[serde(try_from = "LatentReplayData")]
 pub struct LatentReplay {
     pub per: Prioritizer,

@@ -154,6 +154,32 @@ pub fn intrinsic_reward(
     }
 }
 
+/// The running mean b of r_int over the last K real transitions
+/// (`TrainConfig::intrinsic_centering`): the r_int a
+/// real transition stores is r_int − b (not in the paper; 0 = off, the default)..
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct IntrinsicBaseline {
+    mean: f64,
+    seen: u64,
+}
+
+impl IntrinsicBaseline {
+    /// r_int − b, with b the mean before this transition; then b takes r_int in. `k = 0`: r_int.
+    pub fn centre(&mut self, r_int: f32, k: u64) -> f32 {
+        if k == 0 {
+            return r_int;
+        }
+        let centred = if self.seen == 0 {
+            0.0
+        } else {
+            r_int - self.mean as f32
+        };
+        self.seen += 1;
+        self.mean += (r_int as f64 - self.mean) / self.seen.min(k) as f64;
+        centred
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,5 +265,18 @@ mod tests {
             intrinsic_reward(1.0, 4.0, 3.0, 6.0, IntrinsicScale::None),
             4.0
         );
+    }
+
+    #[test]
+    fn the_intrinsic_baseline_is_the_running_mean_then_exponential() {
+        let mut b = IntrinsicBaseline::default();
+        assert_eq!(b.centre(0.7, 0), 0.7, "k = 0 keeps r_int");
+        // k = 2: the first value has no baseline yet; then the exact mean of the first 2, then
+        // b += (r − b) / 2.
+        assert_eq!(b.centre(0.4, 2), 0.0);
+        assert!((b.centre(0.2, 2) - (0.2 - 0.4)).abs() < 1e-7);
+        assert!((b.mean - 0.3).abs() < 1e-6);
+        assert!((b.centre(0.9, 2) - (0.9 - 0.3)).abs() < 1e-7);
+        assert!((b.mean - 0.6).abs() < 1e-6);
     }
 }

@@ -116,7 +116,7 @@ struct NodeState {
 /// The ensemble of local models, one per slot.
 ///
 /// Serialised as [`LocalModelsData`] (the dirty flags are rebuilt from the dirty list).
-#[derive(Serialize, Deserialize)]
+#[derive(Clone, Serialize, Deserialize)]
 #[serde(try_from = "LocalModelsData")]
 pub struct LocalModels {
     /// `[slots, STRIDE]`, see the module doc.

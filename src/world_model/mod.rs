@@ -403,7 +403,7 @@ pub struct StepReport {
 /// buffers, statistics and RNGs, the seed and init counter), so a loaded model continues
 /// bit-identically. Deserialising checks that the map and the models agree with each other and
 /// with the config.
-#[derive(Serialize, Deserialize)]
+#[derive(Clone, Serialize, Deserialize)]
 #[serde(try_from = "WorldModelData")]
 pub struct WorldModel {
     cfg: WorldModelConfig,

@@ -1,6 +1,7 @@
 //! Shared by the learner tests (`tests/learner.rs`, `tests/gpu.rs`).
 
-use lagrasp::agent::cacla::{CaclaConfig, LatentBatch, Learner, LearnerBackend, PixelBatch};
+use lagrasp::agent::cacla::{CaclaConfig, LatentBatch, PixelBatch};
+use lagrasp::agent::learner::{Learner, LearnerBackend};
 use lagrasp::policy::BaselinePolicy;
 use lagrasp::render::cpu::CpuRenderer;
 use lagrasp::scene::SceneSpec;
