@@ -236,21 +236,14 @@ impl GpuContext {
                 info.name
             );
         }
-        // The device burn itself would request (cubecl-wgpu's `try_request_device`): every
-        // adapter feature but MAPPABLE_PRIMARY_BUFFERS, and the adapter's own limits, so burn can
-        // be handed this device.
-        let (device, queue) = pollster::block_on(
-            adapter.request_device(&wgpu::DeviceDescriptor {
-                label: Some("lagrasp"),
-                required_features: adapter
-                    .features()
-                    .difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
-                required_limits: adapter.limits(),
-                experimental_features: wgpu::ExperimentalFeatures::default(),
-                memory_hints: wgpu::MemoryHints::MemoryUsage,
-                trace: wgpu::Trace::Off,
-            }),
-        )
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("lagrasp"),
+            required_features: requested_features(adapter.features()),
+            required_limits: adapter.limits(),
+            experimental_features: wgpu::ExperimentalFeatures::default(),
+            memory_hints: wgpu::MemoryHints::MemoryUsage,
+            trace: wgpu::Trace::Off,
+        }))
         .map_err(|e| anyhow!("cannot open the GPU device `{}`: {e}", info.name))?;
         Ok(Self {
             instance,
@@ -479,9 +472,38 @@ pub fn check_limits(limits: &wgpu::Limits, needs: &[(&str, u64)]) -> Result<()> 
     Ok(())
 }
 
+/// The features the shared device asks for of an adapter that has `adapter`: the device burn
+/// itself would request (cubecl-wgpu's `try_request_device`: every adapter feature but
+/// MAPPABLE_PRIMARY_BUFFERS), less wgpu's experimental features (ray queries, mesh shaders,
+/// cooperative matrices), which a device may only request behind an `unsafe` opt-in and nothing
+/// here uses: requesting them fails on every adapter that has one (Mesa 25's lavapipe, most
+/// recent hardware GPUs).
+pub fn requested_features(adapter: wgpu::Features) -> wgpu::Features {
+    adapter
+        .difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS)
+        .difference(wgpu::Features::all_experimental_mask())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_device_asks_for_no_experimental_feature() {
+        let adapter = wgpu::Features::all_experimental_mask()
+            | wgpu::Features::MAPPABLE_PRIMARY_BUFFERS
+            | wgpu::Features::SHADER_F16
+            | wgpu::Features::TIMESTAMP_QUERY;
+        let asked = requested_features(adapter);
+        assert!(asked
+            .intersection(wgpu::Features::all_experimental_mask())
+            .is_empty());
+        assert!(!asked.contains(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS));
+        assert_eq!(
+            asked,
+            wgpu::Features::SHADER_F16 | wgpu::Features::TIMESTAMP_QUERY
+        );
+    }
 
     #[test]
     fn device_names_parse_and_unknown_ones_are_errors() {
