@@ -310,3 +310,94 @@ fn gpu_learner_equals_the_cpu_learner() {
     eprintln!("cpu vs burn-wgpu ({}): {p:?}", ctx.info.name);
     p.assert_agrees();
 }
+
+/// `train` on the GPU path end to end (frames by the GPU renderer, the learner on burn-wgpu):
+/// a short run stopped right after a checkpoint, then resumed, writes every row with finite
+/// losses, and its policy loads on both devices (the networks are portable between learners).
+#[test]
+fn a_short_gpu_run_checkpoints_resumes_and_its_policy_loads_on_both_devices() {
+    use lagrasp::config::TrainConfig;
+    use lagrasp::gpu::ComputeDevice;
+    use lagrasp::train::RunOptions;
+    let Some(ctx) = gpu("a_short_gpu_run_checkpoints_resumes_and_its_policy_loads_on_both_devices")
+    else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("lagrasp-gpu-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = TrainConfig {
+        seed: 3,
+        envs: 2,
+        episodes: 4,
+        batch: 8,
+        pixel_buffer: 200,
+        latent_buffer: 800,
+        ae_updates_per_transition: 0.05,
+        latent_updates_per_transition: 0.5,
+        learning_starts: 8,
+        checkpoint_every: 2,
+        eval_every: 2,
+        eval_episodes: 2,
+        threads: 2,
+        ..Default::default()
+    };
+    let (sc, dev) = (SceneSpec::default_scene(), ComputeDevice::Gpu(ctx));
+    let halted = RunOptions {
+        halt_after_checkpoint: Some(2),
+        ..Default::default()
+    };
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &halted).unwrap();
+    assert!(dir.join(lagrasp::run_dir::CHECKPOINT_FILE).is_file());
+    let resumed = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    let s = lagrasp::train::run(cfg.clone(), &sc, &dev, &dir, &resumed).unwrap();
+    assert_eq!(s.episodes, 4);
+    let rows = |name: &str| -> Vec<Vec<String>> {
+        std::fs::read_to_string(dir.join(name))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(str::to_string).collect())
+            .collect()
+    };
+    let metrics = rows("metrics.csv");
+    let mut episodes: Vec<usize> = metrics.iter().map(|r| r[0].parse().unwrap()).collect();
+    episodes.sort();
+    assert_eq!(episodes, vec![0, 1, 2, 3]);
+    let losses = rows("losses.csv");
+    assert!(!losses.is_empty());
+    // Every loss that was computed (a field is empty in a window without updates) is finite,
+    // and the pixel and latent updates ran.
+    for r in &losses {
+        for v in r.iter().filter(|v| !v.is_empty()) {
+            let x: f64 = v.parse().unwrap();
+            assert!(x.is_finite(), "{r:?}");
+        }
+    }
+    let last = losses.last().unwrap();
+    assert!(
+        last[6].parse::<u64>().unwrap() > 0,
+        "no pixel update: {last:?}"
+    );
+    assert!(
+        last[7].parse::<u64>().unwrap() > 0,
+        "no latent update: {last:?}"
+    );
+    assert_eq!(rows("eval.csv").len(), 2);
+    // The policy: on the GPU learner and on the CPU learner, the same networks.
+    let on_gpu = lagrasp::run_dir::load_policy(&dir, &dev).unwrap();
+    let on_cpu = lagrasp::run_dir::load_policy(&dir, &ComputeDevice::Cpu).unwrap();
+    let phi = vec![[0.5f32; 16]; 3];
+    let (a, b) = (
+        on_gpu.act_mean(&phi).unwrap(),
+        on_cpu.act_mean(&phi).unwrap(),
+    );
+    for (x, y) in a.iter().zip(&b) {
+        for k in 0..2 {
+            assert!((x[k] - y[k]).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
