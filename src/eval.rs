@@ -185,30 +185,6 @@ pub fn run_episodes_with(
     Ok(per_env.into_iter().flatten().collect())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn action_noise_is_seeded_clipped_and_off_at_zero() {
-        let base = vec![[0.0f32, 0.9]; 64];
-        let noisy = |sigma: f32, seed: u64| {
-            let mut a = base.clone();
-            ActionNoise::new(sigma, seed).apply(&mut a);
-            a
-        };
-        assert_eq!(noisy(0.0, 1), base);
-        let a = noisy(0.35, 1);
-        assert_eq!(a, noisy(0.35, 1), "seeded");
-        assert_ne!(a, noisy(0.35, 2));
-        assert!(a.iter().flatten().all(|x| (-1.0..=1.0).contains(x)));
-        // Near the bound some draws clip at 1; the others spread around the action.
-        assert!(a.iter().any(|x| x[1] == 1.0) && a.iter().any(|x| x[1] < 0.9));
-        let mean = a.iter().map(|x| x[0] as f64).sum::<f64>() / 64.0;
-        assert!(mean.abs() < 0.15, "{mean}");
-    }
-}
-
 /// One episode of `policy` in one environment seeded with `seed`, recorded: its frames
 /// `[T + 1, 3, 32, 64]` (the first observation, then the one after each step; the last is the
 /// world as the episode ended, before the reset), the reward of the step before each frame (0
@@ -235,5 +211,29 @@ pub fn record_episode(
         }
         env.render(renderer, &mut frame)?;
         frames.extend_from_slice(&frame);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn action_noise_is_seeded_clipped_and_off_at_zero() {
+        let base = vec![[0.0f32, 0.9]; 64];
+        let noisy = |sigma: f32, seed: u64| {
+            let mut a = base.clone();
+            ActionNoise::new(sigma, seed).apply(&mut a);
+            a
+        };
+        assert_eq!(noisy(0.0, 1), base);
+        let a = noisy(0.35, 1);
+        assert_eq!(a, noisy(0.35, 1), "seeded");
+        assert_ne!(a, noisy(0.35, 2));
+        assert!(a.iter().flatten().all(|x| (-1.0..=1.0).contains(x)));
+        // Near the bound some draws clip at 1; the others spread around the action.
+        assert!(a.iter().any(|x| x[1] == 1.0) && a.iter().any(|x| x[1] < 0.9));
+        let mean = a.iter().map(|x| x[0] as f64).sum::<f64>() / 64.0;
+        assert!(mean.abs() < 0.15, "{mean}");
     }
 }

@@ -546,6 +546,8 @@ mod tests {
     use super::*;
 
     #[test]
+    // The format's mask as its documentation writes it (the code rotates).
+    #[allow(clippy::manual_rotate)]
     fn masked_crc_of_known_vectors() {
         // CRC-32C check value (RFC 3720 B.4 / the Castagnoli "123456789" vector).
         assert_eq!(crc32c::crc32c(b"123456789"), 0xE306_9283);
