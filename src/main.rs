@@ -506,6 +506,7 @@ fn main() -> Result<()> {
                 resume: resume.is_some(),
                 overwrite,
                 halt_after_checkpoint: None,
+                threads: None,
             };
             let s = lagrasp::train::run(cfg, &scene, &dev, &out, &opts)?;
             if json {

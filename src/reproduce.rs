@@ -483,6 +483,12 @@ pub fn reproduce(
         .filter(|(i, _)| opts.shard.is_none_or(|sh| sh.owns(*i)))
         .map(|(_, r)| r)
         .collect();
+    // The cores divided among the jobs: each run's VecEnv gets `cores / J` threads (at least
+    // 1; J = the jobs that run at once), unless the preset's config sets `threads`. The learner
+    // and the local models of every job share the process's one rayon pool of all cores (and,
+    // on `--device gpu`, the one GPU device). E.g. 16 cores and 8 jobs: 2 VecEnv threads each.
+    let jobs = opts.jobs.max(1).min(specs.len().max(1));
+    let threads = job_threads(preset.base.threads, jobs);
     let next = AtomicUsize::new(0);
     let summary = Mutex::new(ReproduceSummary {
         runs: specs.len(),
@@ -490,7 +496,7 @@ pub fn reproduce(
     });
     let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     std::thread::scope(|s| {
-        for _ in 0..opts.jobs.max(1).min(specs.len()) {
+        for _ in 0..jobs.min(specs.len()) {
             s.spawn(|| loop {
                 if first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
                     return;
@@ -498,7 +504,7 @@ pub fn reproduce(
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 let Some(spec) = specs.get(i) else { return };
                 let dir = out.join("runs").join(spec.name());
-                let r = run_one(&preset, spec, scene, device, &dir, opts.verbose);
+                let r = run_one(&preset, spec, scene, device, &dir, opts.verbose, threads);
                 match r {
                     Ok(what) => {
                         if let Ok(mut s) = summary.lock() {
@@ -653,6 +659,12 @@ fn write_episode_gif(scene: &SceneSpec, dir: &Path) -> Result<()> {
     crate::render::save_episode_gif(&frames, &rewards, 4, &dir.join(EPISODE_GIF))
 }
 
+/// The VecEnv threads of each of `jobs` runs at once: `configured` if the preset's config sets
+/// it (non-zero), else this machine's cores divided among the jobs, at least 1.
+pub fn job_threads(configured: usize, jobs: usize) -> Option<usize> {
+    (configured == 0).then(|| (crate::sim::threads_or_all(0) / jobs.max(1)).max(1))
+}
+
 fn run_one(
     preset: &Preset,
     spec: &RunSpec,
@@ -660,6 +672,7 @@ fn run_one(
     device: &ComputeDevice,
     dir: &Path,
     verbose: bool,
+    threads: Option<usize>,
 ) -> Result<Outcome> {
     if dir.join(DONE_FILE).exists() {
         if !dir.join(EPISODE_GIF).exists() {
@@ -681,6 +694,7 @@ fn run_one(
         resume,
         overwrite: false,
         halt_after_checkpoint: None,
+        threads,
     };
     let summary = crate::train::run(cfg, scene, device, dir, &opts)?;
     write_episode_gif(scene, dir)?;

@@ -8,7 +8,8 @@
 //!    errors, LP, e_per → r_int (Eq. 6-8), and 10 local-model steps per transition (§V);
 //! 5. store the pixel transition in B_pixel and the latent one in B_latent, with r = r_ext + r_int;
 //! 6. imagine from (n_t, φ_t) for every environment (`la` / `static` / `none`, Algorithm 1) into
-//!    B_latent;
+//!    B_latent (on `--device gpu` the local models are evaluated by their shader, one dispatch
+//!    per depth level for all environments' rollouts);
 //! 7. update: encoder/decoder/critic on minibatches of B_pixel (Eq. 5) and the critic head and
 //!    CACLA actor on minibatches of B_latent (Eq. 2-4), at the configured ratios per transition
 //!    (none before a buffer holds `learning_starts`); then one Polyak step of the targets f′ and
@@ -40,7 +41,9 @@ use crate::run_dir::{
 use crate::run_state::{Losses, Running, TrainerState};
 use crate::scene::SceneSpec;
 use crate::sim::{env_seed, StepOutcome, VecEnv};
+use crate::world_model::gpu::GpuLocalModels;
 use crate::world_model::intrinsic::IntrinsicBaseline;
+use crate::world_model::local_models::{Query, OUT};
 use crate::world_model::{Action, Latent, StepInputs, WorldModel};
 
 /// Salt of the trainer's own RNG stream (exploration noise and replay sampling).
@@ -77,6 +80,10 @@ pub struct Trainer {
     pub learner: Learner,
     pub world_model: WorldModel,
     imagination: Imagination,
+    /// On `--device gpu`, the GPU twin that evaluates the local models in imagination (one
+    /// dispatch per depth level); re-synced before each lockstep's rollouts with the models
+    /// that changed (not checkpointed: a resumed run uploads them all).
+    gpu_models: Option<GpuLocalModels>,
     b_pixel: PixelReplay,
     b_latent: LatentReplay,
     /// Draws the behaviour's actions (uniform during `random_steps`, then the Gaussian noise),
@@ -144,6 +151,7 @@ impl Trainer {
             learner,
             world_model,
             imagination,
+            gpu_models: gpu_models(device)?,
             frames,
             ae_budget: 0.0,
             latent_budget: 0.0,
@@ -228,6 +236,7 @@ impl Trainer {
             learner,
             world_model: st.world_model.into_owned(),
             imagination: st.imagination.into_owned(),
+            gpu_models: gpu_models(device)?,
             b_pixel: st.b_pixel.into_owned(),
             b_latent: st.b_latent.into_owned(),
             action_rng: st.action_rng.into_owned(),
@@ -375,22 +384,45 @@ impl Trainer {
         let mut imagined: Vec<ImaginedTransition> = Vec::new();
         if self.env_steps >= self.cfg.imagination_starts {
             let starts: Vec<(u32, Latent)> = (0..n).map(|e| (report.nodes[e], phi[e])).collect();
-            let mut actor_err = None;
+            let (mut actor_err, mut eval_err) = (None, None);
             let learner = &self.learner;
-            let depths = self.imagination.rollouts(
-                &self.world_model,
-                &starts,
-                |latents: &[Latent]| match learner.act_mean(latents) {
-                    Ok(a) => a,
-                    Err(e) => {
-                        actor_err = Some(e);
-                        vec![[0.0; 2]; latents.len()]
-                    }
-                },
-                &mut imagined,
-            );
+            let actor = |latents: &[Latent]| match learner.act_mean(latents) {
+                Ok(a) => a,
+                Err(e) => {
+                    actor_err = Some(e);
+                    vec![[0.0; 2]; latents.len()]
+                }
+            };
+            let depths = match &mut self.gpu_models {
+                None => self
+                    .imagination
+                    .rollouts(&self.world_model, &starts, actor, &mut imagined),
+                Some(gpu) => {
+                    // The GPU copy gets the models that changed since the last lockstep.
+                    let dirty = self.world_model.take_dirty();
+                    gpu.sync(self.world_model.models(), &dirty)?;
+                    self.imagination.rollouts_with(
+                        &self.world_model,
+                        &starts,
+                        actor,
+                        |q: &[Query], o: &mut Vec<[f32; OUT]>| {
+                            if let Err(e) = gpu.evaluate_into(q, o) {
+                                // Non-finite predictions end every rollout unstored; the
+                                // error stops the step below.
+                                eval_err.get_or_insert(e);
+                                o.clear();
+                                o.resize(q.len(), [f32::NAN; OUT]);
+                            }
+                        },
+                        &mut imagined,
+                    )
+                }
+            };
             if let Some(e) = actor_err {
                 return Err(e.context("the actor failed during imagination"));
+            }
+            if let Some(e) = eval_err {
+                return Err(e.context("the GPU local models failed during imagination"));
             }
             let d_max = self.imagination.d_max();
             for (run, &d) in self.running.iter_mut().zip(&depths) {
@@ -572,6 +604,14 @@ impl Trainer {
     }
 }
 
+/// The GPU twin of the local models for imagination on `device` (none on the CPU).
+fn gpu_models(device: &ComputeDevice) -> Result<Option<GpuLocalModels>> {
+    Ok(match device {
+        ComputeDevice::Cpu => None,
+        ComputeDevice::Gpu(ctx) => Some(GpuLocalModels::new(ctx.clone())?),
+    })
+}
+
 /// What a finished run reports.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct TrainSummary {
@@ -601,6 +641,9 @@ pub struct RunOptions {
     /// Stop right after the first checkpoint at or past this many episodes, as a kill would
     /// (for tests of `--resume`).
     pub halt_after_checkpoint: Option<usize>,
+    /// The VecEnv's threads (`threads` of the config) for this call, a resumed run's too:
+    /// `reproduce --jobs J` divides the cores among its jobs. Results do not depend on it.
+    pub threads: Option<usize>,
 }
 
 /// Runs a whole training job into `out` (or continues it with `opts.resume`), checkpointing
@@ -642,7 +685,11 @@ pub fn run(
         )?;
     }
     let (mut t, mut files) = if resume {
-        let t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
+        let mut t = Trainer::resume(&ckpt, scene, device, Some(cfg.episodes))?;
+        if let Some(k) = opts.threads {
+            t.cfg.threads = k;
+            t.env.set_threads(crate::sim::threads_or_all(k))?;
+        }
         let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows, t.eval_rows)?;
         (t, files)
     } else {
@@ -650,6 +697,10 @@ pub fn run(
         // checkpoint goes before anything else changes, so a kill in between never pairs it
         // with the new run's files; the scene before the config, so a directory with a
         // config.toml always has the scene it ran on.
+        let mut cfg = cfg;
+        if let Some(k) = opts.threads {
+            cfg.threads = k;
+        }
         let t = Trainer::new(cfg, scene, device)?;
         for stale in [CHECKPOINT_FILE, POLICY_FILE, BEYOND_FILE] {
             crate::checkpoint::remove_if_exists(out.join(stale))?;

@@ -401,3 +401,244 @@ fn a_short_gpu_run_checkpoints_resumes_and_its_policy_loads_on_both_devices() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Imagination through the GPU twin of the local models (what `train --device gpu` does, one
+/// dispatch per depth level) equals the CPU's rollouts to 1e-5 for the same world model, starts,
+/// actor and RNG state: every transition, at every depth, for `static` (full D_max rollouts)
+/// and `la`; again after the models trained further and only the changed rows were re-synced.
+#[test]
+fn gpu_imagination_equals_the_cpu_rollouts() {
+    use lagrasp::imagination::{Imagination, ImaginationKind, ImaginedTransition};
+    use lagrasp::world_model::gpu::GpuLocalModels;
+    use lagrasp::world_model::{Action, Latent, StepInputs, WorldModel, WorldModelConfig};
+    use rand::{Rng, SeedableRng};
+    let Some(ctx) = gpu("gpu_imagination_equals_the_cpu_rollouts") else {
+        return;
+    };
+    let (n, cfg) = (16, WorldModelConfig::default());
+    let mut wm = WorldModel::new(cfg.clone(), 4).unwrap();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(8);
+    // A contracting linear latent dynamics: several nodes (φ spread over [0, 1.5)^16), each
+    // model trained on enough transitions that LA's gate opens.
+    let mut observe = |wm: &mut WorldModel, steps: usize| -> Vec<(u32, Latent)> {
+        let mut starts = Vec::new();
+        for _ in 0..steps {
+            let phi: Vec<Latent> = (0..n)
+                .map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.5)))
+                .collect();
+            let a: Vec<Action> = (0..n)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
+            let next: Vec<Latent> = phi
+                .iter()
+                .zip(&a)
+                .map(|(p, a)| std::array::from_fn(|k| 0.6 * p[k] + 0.2 * a[k % 2] + 0.3))
+                .collect();
+            let r: Vec<f32> = phi.iter().map(|p| 0.1 * p[0] - 0.05 * p[3]).collect();
+            let rep = wm
+                .observe(&StepInputs {
+                    phi: &phi,
+                    action: &a,
+                    r_ext: &r,
+                    next_phi: &next,
+                    terminal: &vec![false; n],
+                })
+                .unwrap();
+            starts = rep.nodes.iter().copied().zip(phi).collect();
+        }
+        starts
+    };
+    let actor = |b: &[Latent]| -> Vec<Action> {
+        b.iter()
+            .map(|p| [(p[0] - 1.0).tanh(), (p[5] - 1.0).tanh()])
+            .collect()
+    };
+    let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() <= 1e-5);
+    let compare = |a: &[ImaginedTransition], b: &[ImaginedTransition], what: &str| {
+        assert_eq!(a.len(), b.len(), "{what}: transitions");
+        assert!(!a.is_empty(), "{what}: no rollout to compare");
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!(
+                (x.env, x.depth, x.node, x.terminal),
+                (y.env, y.depth, y.node, y.terminal),
+                "{what}"
+            );
+            assert!(close(&x.phi, &y.phi), "{what}: φ {x:?} vs {y:?}");
+            assert!(close(&x.next_phi, &y.next_phi), "{what}: φ̂ {x:?} vs {y:?}");
+            assert!(close(&x.action, &y.action), "{what}: a {x:?} vs {y:?}");
+            assert!(
+                (x.reward - y.reward).abs() <= 1e-5,
+                "{what}: r̂ {x:?} vs {y:?}"
+            );
+        }
+    };
+    let mut gpu_models = GpuLocalModels::new(ctx).unwrap();
+    let mut starts = observe(&mut wm, 150);
+    assert!(wm.nodes() > 3, "{} nodes", wm.nodes());
+    let dirty = wm.take_dirty();
+    gpu_models.sync(wm.models(), &dirty).unwrap();
+    for round in 0..2 {
+        for kind in [ImaginationKind::Static, ImaginationKind::La] {
+            let mut on_cpu = Imagination::new(kind, &cfg, n, 11 + round);
+            let mut on_gpu = on_cpu.clone();
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            let da = on_cpu.rollouts(&wm, &starts, actor, &mut a);
+            let db = on_gpu.rollouts_with(
+                &wm,
+                &starts,
+                actor,
+                |q, o| gpu_models.evaluate_into(q, o).unwrap(),
+                &mut b,
+            );
+            assert_eq!(da, db, "round {round}, {kind:?}: depths");
+            compare(&a, &b, &format!("round {round}, {kind:?}"));
+            // Static runs every rollout to D_max; LA's gate stops some of them early (measured
+            // at round 0: depths 0 to 7 over the 16 environments, 18 nodes).
+            assert!(da.iter().any(|&d| d > 1), "round {round}, {kind:?}: {da:?}");
+        }
+        // The models train on; only the changed rows go up.
+        starts = observe(&mut wm, 10);
+        let dirty = wm.take_dirty();
+        assert!(!dirty.is_empty());
+        gpu_models.sync(wm.models(), &dirty).unwrap();
+    }
+
+    // A short LA run's own world model, latents and actor: a CPU run's checkpoint.
+    use lagrasp::agent::learner::{Learner, LearnerBackend};
+    use lagrasp::config::TrainConfig;
+    use lagrasp::gpu::ComputeDevice;
+    let dir = std::env::temp_dir().join(format!("lagrasp-gpu-imagine-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run = TrainConfig {
+        seed: 2,
+        envs: 8,
+        episodes: 8,
+        batch: 16,
+        pixel_buffer: 400,
+        latent_buffer: 4000,
+        ae_updates_per_transition: 0.05,
+        latent_updates_per_transition: 1.0,
+        learning_starts: 16,
+        checkpoint_every: 8,
+        eval_every: 0,
+        threads: 2,
+        ..Default::default()
+    };
+    assert_eq!(run.variant, ImaginationKind::La);
+    let sc = SceneSpec::default_scene();
+    lagrasp::train::run(run, &sc, &ComputeDevice::Cpu, &dir, &Default::default()).unwrap();
+    let st = lagrasp::run_state::TrainerState::load(&dir.join(lagrasp::run_dir::CHECKPOINT_FILE))
+        .unwrap();
+    let wm = st.world_model.into_owned();
+    let learner =
+        Learner::from_state(st.cfg.cacla.clone(), &LearnerBackend::Cpu, st.learner).unwrap();
+    let phi = learner.encode(&st.frames).unwrap();
+    let starts: Vec<(u32, Latent)> = wm
+        .itm()
+        .nearest_batch(&phi)
+        .iter()
+        .zip(&phi)
+        .map(|(m, p)| (m.unwrap().0, *p))
+        .collect();
+    let actor = |b: &[Latent]| learner.act_mean(b).unwrap();
+    let mut gpu_models =
+        GpuLocalModels::new(gpu("gpu_imagination_equals_the_cpu_rollouts").unwrap()).unwrap();
+    gpu_models.sync(wm.models(), &[]).unwrap();
+    for kind in [ImaginationKind::Static, ImaginationKind::La] {
+        let mut on_cpu = st.imagination.clone().into_owned();
+        if kind == ImaginationKind::Static {
+            on_cpu = Imagination::new(kind, &st.cfg.world_model, 8, 5);
+        }
+        let mut on_gpu = on_cpu.clone();
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let da = on_cpu.rollouts(&wm, &starts, actor, &mut a);
+        let db = on_gpu.rollouts_with(
+            &wm,
+            &starts,
+            actor,
+            |q, o| gpu_models.evaluate_into(q, o).unwrap(),
+            &mut b,
+        );
+        assert_eq!(da, db, "the LA run, {kind:?}: depths");
+        if kind == ImaginationKind::Static {
+            compare(&a, &b, "the LA run, static");
+        } else if !a.is_empty() {
+            compare(&a, &b, "the LA run, la");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `reproduce --jobs 2 --device gpu`: two trainings at once in one process on the shared GPU
+/// device, each with its share of the cores for its VecEnv (`reproduce::job_threads`), give
+/// the same runs as one job at a time (every episode row but its wall time, every loss row).
+#[test]
+fn gpu_reproduce_jobs_share_the_device_and_the_cores() {
+    use lagrasp::gpu::ComputeDevice;
+    use lagrasp::reproduce::{job_threads, reproduce, Preset, ReproduceOptions};
+    let Some(ctx) = gpu("gpu_reproduce_jobs_share_the_device_and_the_cores") else {
+        return;
+    };
+    let mut preset = Preset {
+        episodes: 2,
+        seeds: 1,
+        fig5_d_max: vec![],
+        ..Preset::smoke()
+    };
+    preset.base.envs = 2;
+    preset.base.eval_every = 0;
+    let scene = SceneSpec::embedded(&preset.scene).unwrap();
+    let dev = ComputeDevice::Gpu(ctx);
+    let base = std::env::temp_dir().join(format!("lagrasp-gpu-jobs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let mut outs = Vec::new();
+    for jobs in [2, 1] {
+        let out = base.join(format!("jobs{jobs}"));
+        let opts = ReproduceOptions {
+            jobs,
+            verbose: false,
+            shard: None,
+        };
+        let s = reproduce(preset.clone(), &scene, &dev, &out, &opts).unwrap();
+        assert_eq!((s.runs, s.started), (3, 3), "{s:?}");
+        // Each run's VecEnv threads: the cores divided among the jobs.
+        let want = job_threads(0, jobs).unwrap();
+        for run in ["none-d7-s1", "static-d7-s1", "la-d7-s1"] {
+            let cfg =
+                std::fs::read_to_string(out.join("runs").join(run).join("config.toml")).unwrap();
+            assert!(
+                cfg.lines().any(|l| l == format!("threads = {want}")),
+                "{run} with {jobs} jobs: want threads = {want}"
+            );
+        }
+        outs.push(out);
+    }
+    assert_eq!(job_threads(3, 2), None, "a preset's own `threads` stays");
+    let without_wall = |p: std::path::PathBuf| -> Vec<String> {
+        let text = std::fs::read_to_string(p).unwrap();
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let wall = header.iter().position(|h| *h == "wall_s");
+        lines
+            .map(|l| {
+                l.split(',')
+                    .enumerate()
+                    .filter(|(i, _)| Some(*i) != wall)
+                    .map(|(_, v)| v)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect()
+    };
+    for run in ["none-d7-s1", "static-d7-s1", "la-d7-s1"] {
+        for file in ["metrics.csv", "losses.csv"] {
+            let (a, b) = (
+                without_wall(outs[0].join("runs").join(run).join(file)),
+                without_wall(outs[1].join("runs").join(run).join(file)),
+            );
+            assert!(!a.is_empty());
+            assert_eq!(a, b, "{run}/{file}: 2 jobs and 1 differ");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&base);
+}

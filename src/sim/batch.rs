@@ -99,6 +99,17 @@ impl VecEnv {
         self.pool.current_num_threads()
     }
 
+    /// Steps the worlds on `threads` threads from now on (results are the same whatever the
+    /// count).
+    pub fn set_threads(&mut self, threads: usize) -> anyhow::Result<()> {
+        if threads.max(1) != self.threads() {
+            self.pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads.max(1))
+                .build()?;
+        }
+        Ok(())
+    }
+
     pub fn worlds(&self) -> &[GraspWorld] {
         &self.worlds
     }
