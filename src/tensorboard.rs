@@ -398,11 +398,13 @@ pub fn from_csvs(dir: &Path, envs: usize, origin: f64) -> Result<(Vec<Scalar>, V
     );
     let mut view = View::new(envs, origin, mh, lh, eh)
         .with_context(|| format!("cannot make TensorBoard events of {}", dir.display()))?;
-    let (lcols, ecols, mcols) = (Columns::new(lh), Columns::new(eh), Columns::new(mh));
-    let episodes_i = lcols
+    // The column positions of the view's headers.
+    let episodes_i = view
+        .losses
         .index("episodes")
         .with_context(|| format!("{}/losses.csv has no `episodes` column", dir.display()))?;
-    let (ep_i, es_i) = (mcols.index("episode"), ecols.index("env_steps"));
+    let steps_i = view.losses.index("env_steps").unwrap_or(0);
+    let (ep_i, es_i) = (view.metrics.index("episode"), view.eval.index("env_steps"));
     let mut metrics_rows = m.peekable();
     let mut eval_rows = e.peekable();
     let mut out = Vec::new();
@@ -410,12 +412,7 @@ pub fn from_csvs(dir: &Path, envs: usize, origin: f64) -> Result<(Vec<Scalar>, V
         let what = format!("{}/losses.csv line {}", dir.display(), i + 2);
         let f: Vec<&str> = line.split(',').collect();
         let count: u64 = field(&f, episodes_i, &what, "episodes")?;
-        let env_steps: u64 = field(
-            &f,
-            lcols.index("env_steps").unwrap_or(0),
-            &what,
-            "env_steps",
-        )?;
+        let env_steps: u64 = field(&f, steps_i, &what, "env_steps")?;
         let mut ended = Vec::new();
         while let Some(row) = metrics_rows.peek() {
             let rf: Vec<&str> = row.split(',').collect();

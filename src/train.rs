@@ -32,7 +32,7 @@ use crate::agent::learner::{Learner, LearnerBackend};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
 use crate::config::{TargetUpdates, TrainConfig};
 use crate::gpu::ComputeDevice;
-use crate::imagination::{Imagination, ImaginedTransition};
+use crate::imagination::{Imagination, ImaginationKind, ImaginedTransition};
 use crate::render::{Renderer, FRAME_LEN};
 use crate::run_dir::{
     lock_run_dir, metrics_line, read_beyond, read_greedy, save_policy, write_beyond, EpisodeRow,
@@ -151,7 +151,7 @@ impl Trainer {
             learner,
             world_model,
             imagination,
-            gpu_models: gpu_models(device)?,
+            gpu_models: gpu_models(device, &cfg)?,
             frames,
             ae_budget: 0.0,
             latent_budget: 0.0,
@@ -236,7 +236,7 @@ impl Trainer {
             learner,
             world_model: st.world_model.into_owned(),
             imagination: st.imagination.into_owned(),
-            gpu_models: gpu_models(device)?,
+            gpu_models: gpu_models(device, &cfg)?,
             b_pixel: st.b_pixel.into_owned(),
             b_latent: st.b_latent.into_owned(),
             action_rng: st.action_rng.into_owned(),
@@ -604,11 +604,13 @@ impl Trainer {
     }
 }
 
-/// The GPU twin of the local models for imagination on `device` (none on the CPU).
-fn gpu_models(device: &ComputeDevice) -> Result<Option<GpuLocalModels>> {
+/// The GPU twin of the local models for imagination on `device`: none on the CPU, and none for
+/// a run that never imagines (`none`, or D_max 0), so such a run uploads no model rows.
+fn gpu_models(device: &ComputeDevice, cfg: &TrainConfig) -> Result<Option<GpuLocalModels>> {
+    let imagines = cfg.variant != ImaginationKind::None && cfg.world_model.d_max > 0;
     Ok(match device {
-        ComputeDevice::Cpu => None,
-        ComputeDevice::Gpu(ctx) => Some(GpuLocalModels::new(ctx.clone())?),
+        ComputeDevice::Gpu(ctx) if imagines => Some(GpuLocalModels::new(ctx.clone())?),
+        _ => None,
     })
 }
 
