@@ -11,6 +11,7 @@ use crate::policy::BaselinePolicy;
 use crate::render::cpu::CpuRenderer;
 use crate::scene::SceneSpec;
 use crate::sim::VecEnv;
+use crate::vector_env::PixelVecEnv;
 
 /// Agent steps/s of a VecEnv of `envs` worlds on `threads` threads under the random policy,
 /// and how an agent step compares with the rapier steps inside it.
@@ -63,6 +64,40 @@ pub fn physics(
         // An agent step's cost over (its physics steps x one bare rapier step), measured in this
         // run; meaningful on 1 thread (on more, it includes waiting for the slowest chunk).
         "agent_over_rapier": agent_thread_s / rapier_s,
+    }))
+}
+
+/// Agent steps/s of what an agent outside lagrasp gets per step ([`PixelVecEnv::step`]: the
+/// physics, then every frame rendered on the CPU, final frames where an episode ended) under
+/// the random policy: the Rust side of `python/bench.py`.
+pub fn env(
+    scene: &SceneSpec,
+    envs: usize,
+    threads: usize,
+    seconds: f64,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
+    let mut env = PixelVecEnv::new(scene, envs, seed, threads, crate::gpu::ComputeDevice::Cpu)?;
+    let mut policy = BaselinePolicy::parse("random", envs, seed)?;
+    let mut actions = Vec::new();
+    for _ in 0..10 {
+        policy.act(env.vec_env(), &mut actions);
+        env.step(&actions)?;
+    }
+    let (mut agent_steps, mut stepping) = (0u64, 0f64);
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < seconds || agent_steps == 0 {
+        policy.act(env.vec_env(), &mut actions);
+        let ts = Instant::now();
+        env.step(&actions)?;
+        stepping += ts.elapsed().as_secs_f64();
+        agent_steps += envs as u64;
+    }
+    Ok(json!({
+        "name": "env",
+        "envs": envs,
+        "threads": threads,
+        "per_s": agent_steps as f64 / stepping,
     }))
 }
 

@@ -22,4 +22,5 @@ pub mod scene;
 pub mod sim;
 pub mod tensorboard;
 pub mod train;
+pub mod vector_env;
 pub mod world_model;

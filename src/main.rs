@@ -29,7 +29,8 @@ struct Cli {
 
 #[derive(Args, Clone)]
 struct Common {
-    /// Scene file (TOML); the embedded scenes/nico_grasp.toml when absent.
+    /// Scene file (TOML), or the name of an embedded scene (nico_grasp, nico_grasp_author,
+    /// nico_grasp_calibrated); the embedded scenes/nico_grasp.toml when absent.
     #[arg(long)]
     scene: Option<PathBuf>,
     /// Master seed; every environment's seed derives from it.
@@ -223,6 +224,23 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Step N environments through the actions in a file and write what they returned (frames,
+    /// final frames, rewards, flags) as raw arrays: the Rust side of the Python package's
+    /// bit-for-bit test, and a replay tool.
+    Rollout {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        device: DeviceArgs,
+        #[arg(long)]
+        envs: usize,
+        /// Little-endian f32 `[steps, envs, 2]` (a_shoulder, a_hand).
+        #[arg(long)]
+        actions: PathBuf,
+        /// Folder for obs.u8, final_obs.u8, reward.f32 and flags.u8 (`lagrasp::vector_env::rollout`).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Throughput benchmarks.
     Bench {
         what: BenchKind,
@@ -264,6 +282,9 @@ enum Cmd {
 enum BenchKind {
     /// Agent steps/s of the VecEnv (random policy).
     Physics,
+    /// Agent steps/s with every frame rendered on the CPU (what the Python GraspVectorEnv
+    /// computes each step; random policy).
+    Env,
     /// Frames/s of the CPU renderer.
     RenderCpu,
     /// Frames/s of the GPU batch renderer (upload + one dispatch; with and without readback).
@@ -399,7 +420,7 @@ fn main() -> Result<()> {
             let dev = device.resolve()?;
             let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
             let scene = match scene {
-                Some(p) => SceneSpec::load(&p)?,
+                Some(p) => SceneSpec::load_arg(&p)?,
                 None => SceneSpec::embedded(&preset.scene)?,
             };
             eprintln!(
@@ -672,6 +693,25 @@ fn main() -> Result<()> {
                 );
             }
         }
+        Cmd::Rollout {
+            common,
+            device,
+            envs,
+            actions,
+            out,
+        } => {
+            let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
+            let actions = lagrasp::vector_env::read_actions(&actions, envs.max(1))?;
+            let mut env = lagrasp::vector_env::PixelVecEnv::new(
+                &scene,
+                envs,
+                common.seed,
+                common.threads,
+                device.resolve()?,
+            )?;
+            let sum = lagrasp::vector_env::rollout(&mut env, &actions, &out)?;
+            println!("{}", serde_json::to_string(&sum)?);
+        }
         Cmd::Bench {
             what,
             scene,
@@ -710,6 +750,7 @@ fn main() -> Result<()> {
                         };
                         vec![lagrasp::bench::physics(&scene, envs, t, seconds, seed, sch)]
                     }
+                    BenchKind::Env => vec![lagrasp::bench::env(&scene, envs, t, seconds, seed)],
                     BenchKind::RenderCpu => {
                         vec![lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)]
                     }

@@ -258,12 +258,33 @@ impl SceneSpec {
         Ok(())
     }
 
-    /// The embedded default, or the file at `path` when one is given.
-    pub fn load_or_default(path: Option<&Path>) -> Result<Self> {
-        match path {
-            Some(p) => Self::load(p),
+    /// The embedded default, or [`Self::load_arg`] of `arg` when one is given.
+    pub fn load_or_default(arg: Option<&Path>) -> Result<Self> {
+        match arg {
+            Some(p) => Self::load_arg(p),
             None => Ok(Self::default_scene()),
         }
+    }
+
+    /// A scene as the CLI's `--scene` and the Python package's `scene=` name it: the file at
+    /// `arg`, or, where no file of that name exists, the embedded scene of that name
+    /// ([`EMBEDDED_SCENES`]).
+    pub fn load_arg(arg: &Path) -> Result<Self> {
+        if !arg.exists() {
+            if let Some(name) = arg.to_str() {
+                if EMBEDDED_SCENES.iter().any(|(n, _)| *n == name) {
+                    return Self::embedded(name);
+                }
+            }
+            let names: Vec<&str> = EMBEDDED_SCENES.iter().map(|(n, _)| *n).collect();
+            bail!(
+                "cannot read scene file {}: no such file, and no embedded scene has that name \
+                 (they are {})",
+                arg.display(),
+                names.join(", ")
+            );
+        }
+        Self::load(arg)
     }
 
     /// One of [`EMBEDDED_SCENES`] by name (`nico_grasp`, `nico_grasp_author`,
@@ -481,6 +502,29 @@ mod tests {
         let s = SceneSpec::from_toml_str(DEFAULT_SCENE_TOML, DEFAULT_SCENE_NAME).unwrap();
         assert_eq!(s.task.max_steps, 50);
         assert_eq!((s.camera.width, s.camera.height), (64, 32));
+    }
+
+    #[test]
+    fn a_scene_argument_is_a_file_or_an_embedded_name() {
+        let c = SceneSpec::load_arg(Path::new("nico_grasp_calibrated")).unwrap();
+        assert_eq!(c, SceneSpec::embedded("nico_grasp_calibrated").unwrap());
+        let dir = std::env::temp_dir().join(format!("lagrasp-scene-arg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("s.toml");
+        std::fs::write(
+            &f,
+            DEFAULT_SCENE_TOML.replacen("radius = 0.03", "radius = 0.031", 1),
+        )
+        .unwrap();
+        assert_eq!(SceneSpec::load_arg(&f).unwrap().glass.radius, 0.031);
+        let err = SceneSpec::load_arg(&dir.join("nope.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("nope.toml") && err.contains("nico_grasp_author"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
