@@ -101,6 +101,122 @@ pub fn env(
     }))
 }
 
+/// Independent accumulators of [`fma_peak`]: FMA latency (4 cycles) × up to 2 FMA ports = 8
+/// chains keep every port busy; 12 give slack and fit the registers (AVX-512 has 32, AVX2 16).
+const PEAK_CHAINS: usize = 12;
+
+/// `iters` rounds of a ← a·m + c on `PEAK_CHAINS` registers of the level's width; returns
+/// (lanes per register, every lane's final value). Written with intrinsics: LLVM turns the
+/// same loop over plain arrays into one serial chain per lane (it may interchange the loops),
+/// which measures FMA latency instead of throughput.
+fn fma_loop(simd: crate::agent::conv::Simd, iters: u64) -> (usize, Vec<f32>) {
+    use crate::agent::conv::Simd;
+    let (m, c) = (
+        std::hint::black_box(0.999f32),
+        std::hint::black_box(1e-4f32),
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        #[target_feature(enable = "avx512f")]
+        fn avx512(iters: u64, m: f32, c: f32) -> Vec<f32> {
+            let (mv, cv) = (_mm512_set1_ps(m), _mm512_set1_ps(c));
+            let mut a = [_mm512_set1_ps(1.0); PEAK_CHAINS];
+            for _ in 0..iters {
+                for r in a.iter_mut() {
+                    *r = _mm512_fmadd_ps(*r, mv, cv);
+                }
+            }
+            let mut out = vec![0.0f32; 16 * PEAK_CHAINS];
+            for (k, r) in a.iter().enumerate() {
+                let mut lanes = [0.0f32; 16];
+                // SAFETY: `lanes` holds 16 f32s.
+                unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), *r) };
+                out[k * 16..(k + 1) * 16].copy_from_slice(&lanes);
+            }
+            out
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(iters: u64, m: f32, c: f32) -> Vec<f32> {
+            let (mv, cv) = (_mm256_set1_ps(m), _mm256_set1_ps(c));
+            let mut a = [_mm256_set1_ps(1.0); PEAK_CHAINS];
+            for _ in 0..iters {
+                for r in a.iter_mut() {
+                    *r = _mm256_fmadd_ps(*r, mv, cv);
+                }
+            }
+            let mut out = vec![0.0f32; 8 * PEAK_CHAINS];
+            for (k, r) in a.iter().enumerate() {
+                let mut lanes = [0.0f32; 8];
+                // SAFETY: `lanes` holds 8 f32s.
+                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), *r) };
+                out[k * 8..(k + 1) * 8].copy_from_slice(&lanes);
+            }
+            out
+        }
+        match simd {
+            // SAFETY: `supported` checked that this CPU has the features.
+            Simd::Avx512 if simd.supported() => return (16, unsafe { avx512(iters, m, c) }),
+            // SAFETY: as above.
+            Simd::Avx2 if simd.supported() => return (8, unsafe { avx2(iters, m, c) }),
+            _ => {}
+        }
+    }
+    let mut a = [1.0f32; PEAK_CHAINS];
+    for _ in 0..iters {
+        for r in a.iter_mut() {
+            *r = std::hint::black_box(*r * m + c);
+        }
+    }
+    (1, a.to_vec())
+}
+
+/// The FP32 FLOP limit of this CPU on `threads` threads: a compute-bound loop of fused
+/// multiply-adds compiled for the learner's SIMD level, every thread at once (2 FLOP per FMA).
+/// What `learner`'s GFLOP/s compare with.
+pub fn fma_peak(threads: usize, seconds: f64) -> anyhow::Result<serde_json::Value> {
+    let simd = crate::agent::conv::Simd::detect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    // Calibrate: rounds per call that take ~10 ms on one thread.
+    let mut iters = 1u64 << 14;
+    while {
+        let t = Instant::now();
+        fma_loop(simd, iters);
+        t.elapsed().as_secs_f64() < 0.01
+    } {
+        iters *= 2;
+    }
+    let t0 = Instant::now();
+    let per_thread: Vec<(u64, usize, bool)> = pool.broadcast(|_| {
+        let (mut calls, mut lanes, mut fixed_point) = (0u64, 1, true);
+        while t0.elapsed().as_secs_f64() < seconds || calls == 0 {
+            let (l, out) = fma_loop(simd, iters);
+            // a converges to c / (1 − m) = 0.1: no overflow, no denormals, nothing skipped.
+            fixed_point &= out.iter().all(|v| (v - 0.1).abs() < 1e-3);
+            (lanes, calls) = (l, calls + 1);
+        }
+        (calls, lanes, fixed_point)
+    });
+    let wall = t0.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        per_thread.iter().all(|t| t.2),
+        "the FMA loop did not reach its fixed point"
+    );
+    let flop: f64 = per_thread
+        .iter()
+        .map(|&(calls, lanes, _)| (calls * iters) as f64 * (2 * PEAK_CHAINS * lanes) as f64)
+        .sum();
+    Ok(json!({
+        "name": "fma-peak",
+        "simd": simd.name(),
+        "threads": threads,
+        "gflop_per_s": flop / wall * 1e-9,
+        "gflop_per_s_per_thread": flop / wall * 1e-9 / threads as f64,
+    }))
+}
+
 /// Frames/s of the CPU renderer over `envs` environments on `threads` threads.
 pub fn render_cpu(
     scene: &SceneSpec,

@@ -298,6 +298,9 @@ enum BenchKind {
     Learner,
     /// End-to-end environment steps/s of Algorithm 2 at the paper's update ratios.
     Train,
+    /// This CPU's FP32 FLOP limit: a compute-bound FMA loop at the learner's SIMD level, on
+    /// every thread of `--threads` at once.
+    FmaPeak,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -751,6 +754,7 @@ fn main() -> Result<()> {
                         vec![lagrasp::bench::physics(&scene, envs, t, seconds, seed, sch)]
                     }
                     BenchKind::Env => vec![lagrasp::bench::env(&scene, envs, t, seconds, seed)],
+                    BenchKind::FmaPeak => vec![lagrasp::bench::fma_peak(t, seconds)],
                     BenchKind::RenderCpu => {
                         vec![lagrasp::bench::render_cpu(&scene, envs, t, seconds, seed)]
                     }
