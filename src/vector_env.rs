@@ -260,7 +260,7 @@ pub fn rollout(env: &mut PixelVecEnv, actions: &[[f32; 2]], dir: &Path) -> Resul
         ("reward.f32", &reward),
         ("flags.u8", &flags),
     ] {
-        crate::checkpoint::write_atomic(&dir.join(name), bytes)?;
+        crate::checkpoint::write_atomic(dir.join(name), bytes)?;
     }
     Ok(sum)
 }
