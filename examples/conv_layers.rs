@@ -106,10 +106,7 @@ fn main() {
         for (k, per_s, calls) in kernels {
             let ms = 64.0 * calls as f64 / per_s * 1e3;
             total_ms += ms;
-            println!(
-                "{name:<6} {k:<12} {:>7.1}  {ms:>6.2}",
-                flop * per_s * 1e-9
-            );
+            println!("{name:<6} {k:<12} {:>7.1}  {ms:>6.2}", flop * per_s * 1e-9);
         }
         std::hint::black_box((&out, &g_in, &dw));
     }
