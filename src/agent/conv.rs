@@ -205,7 +205,10 @@ fn forward_impl<const FMA: bool>(
     let mut co = 0;
     while co < c_out {
         co += match c_out - co {
-            n if n >= 8 => fwd_block::<8, FMA>(inp, c_in, w, bias, co, out, store),
+            // Blocks of at most 4 output channels (8 accumulator registers with AVX-512):
+            // LLVM turns an 8-channel block into one serial chain per lane (1 GFLOP/s).
+            // Each output channel's sum runs in the same order whatever the block, so the
+            // blocking changes no bit of the result.
             n if n >= 4 => fwd_block::<4, FMA>(inp, c_in, w, bias, co, out, store),
             3 => fwd_block::<3, FMA>(inp, c_in, w, bias, co, out, store),
             2 => fwd_block::<2, FMA>(inp, c_in, w, bias, co, out, store),
@@ -235,13 +238,20 @@ fn fwd_block<const CO: usize, const FMA: bool>(
             }
             for ci in 0..c_in {
                 let plane = &inp[ci * PLANE..(ci + 1) * PLANE];
-                let wb = &w[ci * 9..];
+                // The block's 9 taps of input channel ci, gathered first: with every index
+                // below a constant, no bounds check sits between the multiply-adds, and LLVM
+                // keeps `acc` in registers (with a checked load per weight it stored all of
+                // `acc` back to the stack after every tap: 5x slower on Ice Lake).
+                let taps: [[f32; 9]; CO] = std::array::from_fn(|j| {
+                    w[((co0 + j) * c_in + ci) * 9..][..9].try_into().unwrap()
+                });
                 for ky in 0..3 {
-                    let row = &plane[(y + ky) * PW + x0..][..XW + 2];
+                    let row: &[f32; XW + 2] =
+                        plane[(y + ky) * PW + x0..][..XW + 2].try_into().unwrap();
                     for kx in 0..3 {
                         let seg: &[f32; XW] = row[kx..kx + XW].try_into().unwrap();
-                        for (j, a) in acc.iter_mut().enumerate() {
-                            let wv = wb[(co0 + j) * c_in * 9 + ky * 3 + kx];
+                        for (a, t) in acc.iter_mut().zip(&taps) {
+                            let wv = t[ky * 3 + kx];
                             for l in 0..XW {
                                 a[l] = madd::<FMA>(seg[l], wv, a[l]);
                             }
