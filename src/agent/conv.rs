@@ -27,6 +27,8 @@ pub const PW: usize = W + 2;
 pub const PLANE: usize = (H + 2) * PW;
 /// Pixels of one row an accumulator block holds (two 16-lane registers with AVX-512).
 const XW: usize = 32;
+/// Channels of the widest layer (Fig. 1: 16).
+const MAX_C: usize = 16;
 /// Pixels per weight-gradient accumulator (one 16-lane register).
 const GW: usize = 16;
 // The kernels step along rows in blocks of XW and GW pixels, with no remainder loop.
@@ -228,6 +230,23 @@ fn fwd_block<const CO: usize, const FMA: bool>(
     out: &mut [f32],
     store: Store,
 ) -> usize {
+    // The block's 9 taps of every input channel, gathered once: with every index below a
+    // constant, no bounds check sits between the multiply-adds, and LLVM keeps `acc` in
+    // registers (with a checked load per weight it stored all of `acc` back to the stack after
+    // every tap: 5x slower on Ice Lake).
+    assert!(
+        c_in <= MAX_C,
+        "conv layers have at most {MAX_C} input channels"
+    );
+    let taps: [[[f32; 9]; CO]; MAX_C] = std::array::from_fn(|ci| {
+        std::array::from_fn(|j| {
+            if ci < c_in {
+                w[((co0 + j) * c_in + ci) * 9..][..9].try_into().unwrap()
+            } else {
+                [0.0; 9]
+            }
+        })
+    });
     for y in 0..H {
         for x0 in (0..W).step_by(XW) {
             let mut acc = [[0.0f32; XW]; CO];
@@ -236,21 +255,14 @@ fn fwd_block<const CO: usize, const FMA: bool>(
                     *a = [b[co0 + j]; XW];
                 }
             }
-            for ci in 0..c_in {
+            for (ci, taps) in taps.iter().enumerate().take(c_in) {
                 let plane = &inp[ci * PLANE..(ci + 1) * PLANE];
-                // The block's 9 taps of input channel ci, gathered first: with every index
-                // below a constant, no bounds check sits between the multiply-adds, and LLVM
-                // keeps `acc` in registers (with a checked load per weight it stored all of
-                // `acc` back to the stack after every tap: 5x slower on Ice Lake).
-                let taps: [[f32; 9]; CO] = std::array::from_fn(|j| {
-                    w[((co0 + j) * c_in + ci) * 9..][..9].try_into().unwrap()
-                });
                 for ky in 0..3 {
                     let row: &[f32; XW + 2] =
                         plane[(y + ky) * PW + x0..][..XW + 2].try_into().unwrap();
                     for kx in 0..3 {
                         let seg: &[f32; XW] = row[kx..kx + XW].try_into().unwrap();
-                        for (a, t) in acc.iter_mut().zip(&taps) {
+                        for (a, t) in acc.iter_mut().zip(taps) {
                             let wv = t[ky * 3 + kx];
                             for l in 0..XW {
                                 a[l] = madd::<FMA>(seg[l], wv, a[l]);
