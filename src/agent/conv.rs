@@ -284,7 +284,10 @@ fn fwd_block<const CO: usize, const FMA: bool>(
                     Store::Mask(m) => {
                         let m: &[f32; XW] = m[base..base + XW].try_into().unwrap();
                         for l in 0..XW {
-                            o[l] = if m[l] > 0.0 { a[l] } else { 0.0 };
+                            // a where m > 0, else +0.0, as bits: a compare and an AND, where
+                            // `if` became a branch per lane (unpredictable on activations).
+                            let keep = 0u32.wrapping_sub((m[l] > 0.0) as u32);
+                            o[l] = f32::from_bits(a[l].to_bits() & keep);
                         }
                     }
                 }
