@@ -573,7 +573,10 @@ fn enc_dense_back_impl<const FMA: bool>(
             }
             let dst: &mut [f32; W] = (&mut gh3[c * PLANE + at(y, 0)..][..W]).try_into().unwrap();
             for x in 0..W {
-                dst[x] = if hrow[x] > 0.0 { gh[x] } else { 0.0 };
+                // gh where h3 > 0, else +0.0, as bits (a compare and an AND; an `if` became a
+                // branch per pixel, unpredictable on ReLU activations).
+                let keep = 0u32.wrapping_sub((hrow[x] > 0.0) as u32);
+                dst[x] = f32::from_bits(gh[x].to_bits() & keep);
             }
         }
     }
