@@ -118,42 +118,43 @@ fn fma_loop(simd: crate::agent::conv::Simd, iters: u64) -> (usize, Vec<f32>) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::*;
-        #[target_feature(enable = "avx512f")]
-        fn avx512(iters: u64, m: f32, c: f32) -> Vec<f32> {
-            let (mv, cv) = (_mm512_set1_ps(m), _mm512_set1_ps(c));
-            let mut a = [_mm512_set1_ps(1.0); PEAK_CHAINS];
-            for _ in 0..iters {
-                for r in a.iter_mut() {
-                    *r = _mm512_fmadd_ps(*r, mv, cv);
+        /// One copy of the loop per register width: `$lanes` lanes by the given intrinsics.
+        macro_rules! fma_copy {
+            ($name:ident, $feat:literal, $lanes:literal, $set1:ident, $fmadd:ident, $store:ident) => {
+                #[target_feature(enable = $feat)]
+                fn $name(iters: u64, m: f32, c: f32) -> Vec<f32> {
+                    let (mv, cv) = ($set1(m), $set1(c));
+                    let mut a = [$set1(1.0); PEAK_CHAINS];
+                    for _ in 0..iters {
+                        for r in a.iter_mut() {
+                            *r = $fmadd(*r, mv, cv);
+                        }
+                    }
+                    let mut out = vec![0.0f32; $lanes * PEAK_CHAINS];
+                    for (lanes, r) in out.chunks_exact_mut($lanes).zip(a) {
+                        // SAFETY: `lanes` holds one register's worth of f32s.
+                        unsafe { $store(lanes.as_mut_ptr(), r) };
+                    }
+                    out
                 }
-            }
-            let mut out = vec![0.0f32; 16 * PEAK_CHAINS];
-            for (k, r) in a.iter().enumerate() {
-                let mut lanes = [0.0f32; 16];
-                // SAFETY: `lanes` holds 16 f32s.
-                unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), *r) };
-                out[k * 16..(k + 1) * 16].copy_from_slice(&lanes);
-            }
-            out
+            };
         }
-        #[target_feature(enable = "avx2,fma")]
-        fn avx2(iters: u64, m: f32, c: f32) -> Vec<f32> {
-            let (mv, cv) = (_mm256_set1_ps(m), _mm256_set1_ps(c));
-            let mut a = [_mm256_set1_ps(1.0); PEAK_CHAINS];
-            for _ in 0..iters {
-                for r in a.iter_mut() {
-                    *r = _mm256_fmadd_ps(*r, mv, cv);
-                }
-            }
-            let mut out = vec![0.0f32; 8 * PEAK_CHAINS];
-            for (k, r) in a.iter().enumerate() {
-                let mut lanes = [0.0f32; 8];
-                // SAFETY: `lanes` holds 8 f32s.
-                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), *r) };
-                out[k * 8..(k + 1) * 8].copy_from_slice(&lanes);
-            }
-            out
-        }
+        fma_copy!(
+            avx512,
+            "avx512f",
+            16,
+            _mm512_set1_ps,
+            _mm512_fmadd_ps,
+            _mm512_storeu_ps
+        );
+        fma_copy!(
+            avx2,
+            "avx2,fma",
+            8,
+            _mm256_set1_ps,
+            _mm256_fmadd_ps,
+            _mm256_storeu_ps
+        );
         match simd {
             // SAFETY: `supported` checked that this CPU has the features.
             Simd::Avx512 if simd.supported() => return (16, unsafe { avx512(iters, m, c) }),

@@ -23,7 +23,6 @@ pub struct PixelVecEnv {
     renderer: Renderer,
     scene: SceneSpec,
     device: ComputeDevice,
-    threads: usize,
     /// `[N, 3, 32, 64]` u8: every environment's current frame.
     frames: Vec<u8>,
     /// `[N, 3, 32, 64]` u8: the frame each episode that ended in the latest step ended in
@@ -48,15 +47,13 @@ impl PixelVecEnv {
         if n == 0 {
             bail!("num_envs must be at least 1 (got 0)");
         }
-        let threads = threads_or_all(threads);
-        let env = VecEnv::new(scene, n, seed, threads)?;
+        let env = VecEnv::new(scene, n, seed, threads_or_all(threads))?;
         let renderer = Renderer::new(&device, scene)?;
         let mut me = Self {
             env,
             renderer,
             scene: scene.clone(),
             device,
-            threads,
             frames: Vec::new(),
             final_frames: Vec::new(),
             outcomes: Vec::new(),
@@ -76,7 +73,7 @@ impl PixelVecEnv {
 
     /// Threads of the VecEnv's pool (physics and CPU rendering).
     pub fn threads(&self) -> usize {
-        self.threads
+        self.env.threads()
     }
 
     pub fn device(&self) -> &ComputeDevice {
@@ -95,7 +92,7 @@ impl PixelVecEnv {
     pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
         match seed {
             Some(s) => {
-                self.env = VecEnv::new(&self.scene, self.env.len(), s, self.threads)?;
+                self.env = VecEnv::new(&self.scene, self.env.len(), s, self.env.threads())?;
                 self.fresh = true;
             }
             None if self.fresh => {}
@@ -144,6 +141,12 @@ impl PixelVecEnv {
     /// `[N, 3, 32, 64]` u8: the current frame of every environment.
     pub fn frames(&self) -> &[u8] {
         &self.frames
+    }
+
+    /// `[N, 3, 32, 64]` u8: the frames the episodes that ended in the latest step ended in,
+    /// meaningful only at those environments' rows (the others hold older frames).
+    pub fn final_frames(&self) -> &[u8] {
+        &self.final_frames
     }
 
     /// Environment `i`'s final frame of the episode that ended in the latest step (`[3, 32, 64]`
@@ -239,8 +242,8 @@ pub fn rollout(env: &mut PixelVecEnv, actions: &[[f32; 2]], dir: &Path) -> Resul
     };
     obs.extend_from_slice(env.frames());
     for (t, acts) in actions.chunks_exact(n).enumerate() {
-        let outs = env.step(acts)?.to_vec();
-        for (i, o) in outs.iter().enumerate() {
+        env.step(acts)?;
+        for (i, o) in env.outcomes().iter().enumerate() {
             reward.extend_from_slice(&o.reward.to_le_bytes());
             let truncated = o.done && !o.terminal;
             flags.extend([o.terminal, truncated, o.success, o.toppled].map(u8::from));

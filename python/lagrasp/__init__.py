@@ -44,25 +44,19 @@ def embedded_scenes() -> list[str]:
     return list(_native.embedded_scenes())
 
 
-def _check_count(name: str, value: Any, minimum: int) -> int:
+def _check_int(name: str, value: Any, minimum: int, below: Optional[int] = None) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{name} must be an int, got {value!r}")
     if value < minimum:
         raise ValueError(f"{name} must be at least {minimum}, got {value}")
+    if below is not None and value >= below:
+        raise ValueError(f"{name} must be below {below}, got {value}")
     return int(value)
 
 
 def _check_seed(seed: Any) -> Optional[int]:
-    if seed is None:
-        return None
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
-        raise ValueError(
-            f"seed must be a non-negative int or None, got {seed!r} "
-            "(one master seed; each environment's seed derives from it)"
-        )
-    if not 0 <= int(seed) < 2**64:
-        raise ValueError(f"seed must be in [0, 2**64), got {seed}")
-    return int(seed)
+    """None, or one master seed in [0, 2**64) (each environment's seed derives from it)."""
+    return None if seed is None else _check_int("seed", seed, 0, 2**64)
 
 
 class GraspVectorEnv(VectorEnv):
@@ -90,11 +84,9 @@ class GraspVectorEnv(VectorEnv):
         threads: int = 0,
         allow_software_adapter: bool = False,
     ):
-        num_envs = _check_count("num_envs", num_envs, 1)
-        threads = _check_count("threads", threads, 0)
-        seed = _check_seed(seed)
-        if seed is None:
-            seed = 0
+        num_envs = _check_int("num_envs", num_envs, 1)
+        threads = _check_int("threads", threads, 0)
+        seed = _check_seed(seed) or 0
         if not isinstance(device, str) or device.lower() not in _DEVICES:
             raise ValueError(f"device must be one of {', '.join(_DEVICES)}; got {device!r}")
         if scene is not None and not isinstance(scene, (str, os.PathLike)):

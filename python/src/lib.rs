@@ -8,7 +8,9 @@
 //! `RuntimeError`; the physics and rendering run with the GIL released.
 
 use lagrasp::gpu::{ComputeDevice, DeviceChoice};
-use lagrasp::render::{FRAME_H, FRAME_LEN, FRAME_W};
+use std::borrow::Cow;
+
+use lagrasp::render::{FRAME_H, FRAME_W};
 use lagrasp::scene::SceneSpec;
 use lagrasp::vector_env::PixelVecEnv;
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -46,9 +48,6 @@ impl NativeVecEnv {
         threads: usize,
         allow_software_adapter: bool,
     ) -> PyResult<Self> {
-        if num_envs == 0 {
-            return Err(PyValueError::new_err("num_envs must be at least 1 (got 0)"));
-        }
         let spec = SceneSpec::load_or_default(scene.as_deref()).map_err(value_error)?;
         let choice: DeviceChoice = device.parse().map_err(value_error)?;
         let device = ComputeDevice::resolve(choice, allow_software_adapter)
@@ -113,12 +112,19 @@ impl NativeVecEnv {
                  got {shape:?}"
             )));
         }
-        let acts: Vec<[f32; 2]> = actions
-            .as_array()
-            .rows()
-            .into_iter()
-            .map(|r| [r[0], r[1]])
-            .collect();
+        // The actions as (a_shoulder, a_hand) pairs: the array's own memory when it is C
+        // contiguous (the Python wrapper makes it so), a copy otherwise.
+        let acts: Cow<'_, [[f32; 2]]> = match actions.as_slice() {
+            Ok(flat) => Cow::Borrowed(bytemuck::cast_slice(flat)),
+            Err(_) => Cow::Owned(
+                actions
+                    .as_array()
+                    .rows()
+                    .into_iter()
+                    .map(|r| [r[0], r[1]])
+                    .collect(),
+            ),
+        };
         let env = &mut self.env;
         py.detach(|| env.step(&acts).map(|_| ()))
             .map_err(value_error)?;
@@ -129,13 +135,7 @@ impl NativeVecEnv {
             PyArray1::from_iter(py, outs.iter().map(f)).into_any()
         };
         let final_obs = if outs.iter().any(|o| o.done) {
-            let mut fin = vec![0u8; n * FRAME_LEN];
-            for (i, f) in fin.chunks_exact_mut(FRAME_LEN).enumerate() {
-                if let Some(src) = self.env.final_frame(i) {
-                    f.copy_from_slice(src);
-                }
-            }
-            frames_array(py, &fin, n)?
+            frames_array(py, self.env.final_frames(), n)?
         } else {
             py.None().into_bound(py)
         };
