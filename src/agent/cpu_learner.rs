@@ -265,6 +265,43 @@ struct Work {
     vh: [f32; HEAD_HIDDEN],
     ga: Vec<f32>,
     gb: Vec<f32>,
+    /// The dense layers' outer-product factors of the group's samples so far, for their ∂W
+    /// ([`dense_weight_grads`]).
+    kept: DenseKept,
+}
+
+/// Per sample of a group: φ and ∂(d0's pre-activation) for the decoder dense layer's
+/// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k.
+/// Stored unpadded (`(c·H + y)·W + x`); the products are summed once per group, sample by sample,
+/// so each ∂W element sees the same multiply-adds in the same order as a per-sample update while
+/// the two 512 KiB ∂W tensors are read and written once per group instead of once per sample.
+struct DenseKept {
+    samples: usize,
+    phi: [[f32; LATENT]; GROUP],
+    g_dec: Vec<f32>,
+    h3: Vec<f32>,
+    gphi: [[f32; LATENT]; GROUP],
+}
+
+impl DenseKept {
+    fn new() -> Self {
+        Self {
+            samples: 0,
+            phi: [[0.0; LATENT]; GROUP],
+            g_dec: vec![0.0; GROUP * BOT * HW],
+            h3: vec![0.0; GROUP * BOT * HW],
+            gphi: [[0.0; LATENT]; GROUP],
+        }
+    }
+}
+
+/// Copies 4 padded planes into `dst` unpadded.
+fn unpad_planes(src: &[f32], dst: &mut [f32]) {
+    for c in 0..BOT {
+        for y in 0..H {
+            dst[(c * H + y) * W..][..W].copy_from_slice(&src[c * PLANE + at(y, 0)..][..W]);
+        }
+    }
 }
 
 impl Work {
@@ -279,6 +316,7 @@ impl Work {
             vh: [0.0; HEAD_HIDDEN],
             ga: conv::planes(16),
             gb: conv::planes(16),
+            kept: DenseKept::new(),
         }
     }
 }
@@ -479,13 +517,11 @@ fn dec_dense_impl<const FMA: bool>(phi: &[f32; LATENT], dfw: &[f32], dfb: &[f32]
 }
 
 per_level! {
-    /// Backward pass of [`dec_dense`] from `g` (4 planes, already through the ReLU):
-    /// ∂W[k, j] += φ_k·g_j, ∂b_j += g_j, ∂φ_k += Σ_j W[k, j]·g_j.
+    /// Backward pass of [`dec_dense`] from `g` (4 planes, already through the ReLU), but for ∂W
+    /// (deferred to [`dense_weight_grads`]): ∂b_j += g_j, ∂φ_k += Σ_j W[k, j]·g_j.
     fn dec_dense_back(
-        phi: &[f32; LATENT],
         dfw: &[f32],
         g: &[f32],
-        dw: &mut [f32],
         db: &mut [f32],
         gphi: &mut [f32; LATENT],
     ) => dec_dense_back_impl
@@ -493,10 +529,8 @@ per_level! {
 
 #[inline(always)]
 fn dec_dense_back_impl<const FMA: bool>(
-    phi: &[f32; LATENT],
     dfw: &[f32],
     g: &[f32],
-    dw: &mut [f32],
     db: &mut [f32],
     gphi: &mut [f32; LATENT],
 ) {
@@ -510,12 +544,9 @@ fn dec_dense_back_impl<const FMA: bool>(
                 b[x] += gs[x];
             }
             for k in 0..LATENT {
-                let p = phi[k];
                 let wr: &[f32; W] = dfw[k * BOT * HW + j0..][..W].try_into().unwrap();
-                let dr: &mut [f32; W] = (&mut dw[k * BOT * HW + j0..][..W]).try_into().unwrap();
                 let a = &mut acc[k];
                 for x in 0..W {
-                    dr[x] = madd::<FMA>(p, gs[x], dr[x]);
                     a[x] = madd::<FMA>(wr[x], gs[x], a[x]);
                 }
             }
@@ -527,13 +558,13 @@ fn dec_dense_back_impl<const FMA: bool>(
 }
 
 per_level! {
-    /// Backward pass of [`enc_dense`] from ∂φ (through φ's ReLU): ∂W[i, k] += h3_i·∂φ_k,
-    /// ∂b += ∂φ, and ∂h3 = (Wᵀ∂φ) masked by h3 > 0 into `gh3` (4 planes). `eft` is W transposed.
+    /// Backward pass of [`enc_dense`] from ∂φ (through φ's ReLU), but for ∂W (deferred to
+    /// [`dense_weight_grads`]): ∂b += ∂φ, and ∂h3 = (Wᵀ∂φ) masked by h3 > 0 into `gh3` (4 planes).
+    /// `eft` is W transposed.
     fn enc_dense_back(
         h3: &[f32],
         eft: &[f32],
         gphi: &[f32; LATENT],
-        dw: &mut [f32],
         db: &mut [f32],
         gh3: &mut [f32],
     ) => enc_dense_back_impl
@@ -544,7 +575,6 @@ fn enc_dense_back_impl<const FMA: bool>(
     h3: &[f32],
     eft: &[f32],
     gphi: &[f32; LATENT],
-    dw: &mut [f32],
     db: &mut [f32],
     gh3: &mut [f32],
 ) {
@@ -562,15 +592,6 @@ fn enc_dense_back_impl<const FMA: bool>(
                     gh[x] = madd::<FMA>(gphi[k], wr[x], gh[x]);
                 }
             }
-            let drow = &mut dw[i0 * LATENT..][..W * LATENT];
-            for (x, &h) in hrow.iter().enumerate() {
-                let dr: &mut [f32; LATENT] = (&mut drow[x * LATENT..(x + 1) * LATENT])
-                    .try_into()
-                    .unwrap();
-                for k in 0..LATENT {
-                    dr[k] = madd::<FMA>(h, gphi[k], dr[k]);
-                }
-            }
             let dst: &mut [f32; W] = (&mut gh3[c * PLANE + at(y, 0)..][..W]).try_into().unwrap();
             for x in 0..W {
                 // gh where h3 > 0, else +0.0, as bits (a compare and an AND; an `if` became a
@@ -579,6 +600,48 @@ fn enc_dense_back_impl<const FMA: bool>(
                 dst[x] = f32::from_bits(gh[x].to_bits() & keep);
             }
         }
+    }
+}
+
+per_level! {
+    /// ∂W of both dense layers for a group's kept samples, in sample order per element: the
+    /// decoder's ∂W[k, j] += φ_k·g_j (`[16, 8192]`) and the encoder's ∂W[i, k] += h3_i·∂φ_k
+    /// (`[8192, 16]`), each element held in registers across the samples.
+    fn dense_weight_grads(kept: &DenseKept, dec_dw: &mut [f32], enc_dw: &mut [f32]) => dense_weight_grads_impl
+}
+
+#[inline(always)]
+fn dense_weight_grads_impl<const FMA: bool>(
+    kept: &DenseKept,
+    dec_dw: &mut [f32],
+    enc_dw: &mut [f32],
+) {
+    let m = kept.samples;
+    for j0 in (0..BOT * HW).step_by(W) {
+        for k in 0..LATENT {
+            let dr: &mut [f32; W] = (&mut dec_dw[k * BOT * HW + j0..][..W]).try_into().unwrap();
+            let mut acc = *dr;
+            for s in 0..m {
+                let p = kept.phi[s][k];
+                let gs: &[f32; W] = kept.g_dec[s * BOT * HW + j0..][..W].try_into().unwrap();
+                for x in 0..W {
+                    acc[x] = madd::<FMA>(p, gs[x], acc[x]);
+                }
+            }
+            *dr = acc;
+        }
+    }
+    for i in 0..BOT * HW {
+        let dr: &mut [f32; LATENT] = (&mut enc_dw[i * LATENT..][..LATENT]).try_into().unwrap();
+        let mut acc = *dr;
+        for s in 0..m {
+            let h = kept.h3[s * BOT * HW + i];
+            let gp = &kept.gphi[s];
+            for k in 0..LATENT {
+                acc[k] = madd::<FMA>(h, gp[k], acc[k]);
+            }
+        }
+        *dr = acc;
     }
 }
 
@@ -703,8 +766,11 @@ fn pixel_sample(
     conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
     conv_backward(simd, D1, &prep.d1t, &wk.d0, &wk.gb, g, Some(&mut wk.ga));
     let mut gphi = [0.0f32; LATENT];
-    let (dw, db) = grad_of(g, t::DFW);
-    dec_dense_back(simd, &wk.e.phi, w(t::DFW), &wk.ga, dw, db, &mut gphi);
+    let slot = wk.kept.samples;
+    wk.kept.phi[slot] = wk.e.phi;
+    unpad_planes(&wk.ga, &mut wk.kept.g_dec[slot * BOT * HW..][..BOT * HW]);
+    let (_, db) = grad_of(g, t::DFW);
+    dec_dense_back(simd, w(t::DFW), &wk.ga, db, &mut gphi);
 
     // ---- backward through V: ∂V = −coef·w·δ.
     let gv = -coef.critic * weight * delta;
@@ -717,8 +783,11 @@ fn pixel_sample(
             *gk = 0.0;
         }
     }
-    let (dw, db) = grad_of(g, t::EFW);
-    enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, dw, db, &mut wk.gb);
+    wk.kept.gphi[slot] = gphi;
+    unpad_planes(&wk.e.h3, &mut wk.kept.h3[slot * BOT * HW..][..BOT * HW]);
+    wk.kept.samples += 1;
+    let (_, db) = grad_of(g, t::EFW);
+    enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, db, &mut wk.gb);
     conv_backward(simd, E3, &prep.e3t, &wk.e.h2, &wk.gb, g, Some(&mut wk.ga));
     conv_backward(simd, E2, &prep.e2t, &wk.e.h1, &wk.ga, g, Some(&mut wk.gb));
     conv_backward(simd, E1, &[], &wk.e.x, &wk.gb, g, None);
@@ -874,6 +943,7 @@ impl CpuLearner {
             .enumerate()
             .map(|(gi, (wk, g))| {
                 g.fill(0.0);
+                wk.kept.samples = 0;
                 let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
                 let mut deltas = Vec::with_capacity(rows.len());
                 let mut sq = 0.0f32;
@@ -889,6 +959,12 @@ impl CpuLearner {
                     deltas.push(d);
                     sq += s;
                 }
+                // The dense layers' ∂W, deferred to here (DenseKept); the two tensors are apart
+                // in `g` (decoder's after the encoder's).
+                let (lo, hi) = g.split_at_mut(NET_OFF[t::DFW]);
+                let enc_dw = &mut lo[NET_OFF[t::EFW]..NET_OFF[t::EFW + 1]];
+                let dec_dw = &mut hi[..NET_OFF[t::DFW + 1] - NET_OFF[t::DFW]];
+                dense_weight_grads(simd, &wk.kept, dec_dw, enc_dw);
                 (deltas, sq)
             })
             .collect();
