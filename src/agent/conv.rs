@@ -25,14 +25,18 @@ pub const W: usize = FRAME_W;
 pub const PW: usize = W + 2;
 /// Padded plane size.
 pub const PLANE: usize = (H + 2) * PW;
-/// Pixels of one row an accumulator block holds (two 16-lane registers with AVX-512).
+/// Pixels of one row an accumulator block holds: 4 registers with AVX-512 (so a block of 4
+/// output channels keeps 16 sums in flight, enough to hide the multiply-add latency: 1.7-2x the
+/// GFLOP/s of 2 registers, `examples/conv_layers.rs`), 2 with the narrower levels (which have 16
+/// registers in all).
+const XW_WIDE: usize = 64;
 const XW: usize = 32;
 /// Channels of the widest layer (Fig. 1: 16).
 const MAX_C: usize = 16;
 /// Pixels per weight-gradient accumulator (one 16-lane register).
 const GW: usize = 16;
 // The kernels step along rows in blocks of XW and GW pixels, with no remainder loop.
-const _: () = assert!(W.is_multiple_of(XW) && W.is_multiple_of(GW));
+const _: () = assert!(W.is_multiple_of(XW_WIDE) && W.is_multiple_of(XW) && W.is_multiple_of(GW));
 
 /// The vector instructions the CPU learner was compiled for at run time.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,8 +115,19 @@ impl Simd {
 
 /// Defines `pub fn $name(simd: Simd, args..)` that runs `$imp::<FMA>(args..)` compiled for the
 /// given SIMD level (`$imp` must be `#[inline(always)]` so the target features reach its loops).
+/// Written `=> $imp::<LANES>`, it runs `$imp::<FMA, LANES>` instead, LANES being the level's f32
+/// lanes per register (16, 8, 4), for kernels whose register blocking depends on the width.
 macro_rules! per_level {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident : $t:ty),* $(,)?) => $imp:ident::<LANES>) => {
+        $crate::agent::conv::per_level!(@emit [$(#[$m])*] $vis $name [$($a: $t),*]
+            $imp [true, 16] [true, 8] [false, 4]);
+    };
     ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident : $t:ty),* $(,)?) => $imp:ident) => {
+        $crate::agent::conv::per_level!(@emit [$(#[$m])*] $vis $name [$($a: $t),*]
+            $imp [true] [true] [false]);
+    };
+    (@emit [$(#[$m:meta])*] $vis:vis $name:ident [$($a:ident : $t:ty),*]
+        $imp:ident [$($g512:tt)*] [$($g2:tt)*] [$($gp:tt)*]) => {
         $(#[$m])*
         #[allow(clippy::too_many_arguments)]
         $vis fn $name(simd: $crate::agent::conv::Simd, $($a: $t),*) {
@@ -121,14 +136,14 @@ macro_rules! per_level {
             #[inline(never)]
             #[allow(clippy::too_many_arguments)]
             fn avx512($($a: $t),*) {
-                $imp::<true>($($a),*)
+                $imp::<$($g512)*>($($a),*)
             }
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,fma")]
             #[inline(never)]
             #[allow(clippy::too_many_arguments)]
             fn avx2($($a: $t),*) {
-                $imp::<true>($($a),*)
+                $imp::<$($g2)*>($($a),*)
             }
             match simd {
                 // SAFETY: `supported` checked (cached feature detection) that this CPU has
@@ -138,7 +153,7 @@ macro_rules! per_level {
                 // SAFETY: as above.
                 #[cfg(target_arch = "x86_64")]
                 $crate::agent::conv::Simd::Avx2 if simd.supported() => unsafe { avx2($($a),*) },
-                _ => $imp::<false>($($a),*),
+                _ => $imp::<$($gp)*>($($a),*),
             }
         }
     };
@@ -178,50 +193,96 @@ pub fn planes(c: usize) -> Vec<f32> {
     vec![0.0; c * PLANE]
 }
 
-per_level! {
-    /// Forward pass: `out[co] = bias[co] + Σ_{ci,ky,kx} w[co, ci, ky, kx] · in[ci](y+ky−1, x+kx−1)`,
-    /// then `store`. `inp` holds `c_in` planes, `out` `c_out`.
-    pub fn forward(
-        inp: &[f32],
-        c_in: usize,
-        w: &[f32],
-        bias: Option<&[f32]>,
-        out: &mut [f32],
-        c_out: usize,
-        store: Store<'_>,
-    ) => forward_impl
-}
-
-#[inline(always)]
-fn forward_impl<const FMA: bool>(
+/// Forward pass: `out[co] = bias[co] + Σ_{ci,ky,kx} w[co, ci, ky, kx] · in[ci](y+ky−1, x+kx−1)`,
+/// then `store`. `inp` holds `c_in` planes, `out` `c_out`.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    simd: Simd,
     inp: &[f32],
     c_in: usize,
     w: &[f32],
     bias: Option<&[f32]>,
     out: &mut [f32],
     c_out: usize,
-    store: Store,
+    store: Store<'_>,
 ) {
     debug_assert_eq!(w.len(), c_out * c_in * 9);
     debug_assert!(inp.len() >= c_in * PLANE && out.len() >= c_out * PLANE);
     let mut co = 0;
     while co < c_out {
+        // Blocks of at most 4 output channels (16 sums in registers with AVX-512): LLVM turns
+        // an 8-channel block into one serial chain per lane (1 GFLOP/s). Each output channel's
+        // sum runs in the same order whatever the block, so the blocking changes no bit of the
+        // result. Each block size is its own function per level: inlined together into one,
+        // LLVM spilled the sums of the 4-channel block at 4 registers per row (16 GFLOP/s).
         co += match c_out - co {
-            // Blocks of at most 4 output channels (8 accumulator registers with AVX-512):
-            // LLVM turns an 8-channel block into one serial chain per lane (1 GFLOP/s).
-            // Each output channel's sum runs in the same order whatever the block, so the
-            // blocking changes no bit of the result.
-            n if n >= 4 => fwd_block::<4, FMA>(inp, c_in, w, bias, co, out, store),
-            3 => fwd_block::<3, FMA>(inp, c_in, w, bias, co, out, store),
-            2 => fwd_block::<2, FMA>(inp, c_in, w, bias, co, out, store),
-            _ => fwd_block::<1, FMA>(inp, c_in, w, bias, co, out, store),
+            n if n >= 4 => {
+                fwd4(simd, inp, c_in, w, bias, co, out, store);
+                4
+            }
+            3 => {
+                fwd3(simd, inp, c_in, w, bias, co, out, store);
+                3
+            }
+            2 => {
+                fwd2(simd, inp, c_in, w, bias, co, out, store);
+                2
+            }
+            _ => {
+                fwd1(simd, inp, c_in, w, bias, co, out, store);
+                1
+            }
         };
     }
 }
 
-/// Output channels `co0..co0 + CO` of [`forward`]; returns `CO`.
+/// Defines `$name`, [`fwd_block`] for `$co` output channels, per SIMD level: rows of
+/// [`XW_WIDE`] pixels with AVX-512 (16 lanes), of [`XW`] otherwise (and for 3 channels, where 12
+/// sums at XW_WIDE ran at a third of the speed).
+macro_rules! fwd_blocks {
+    ($($name:ident, $imp:ident, $co:literal, $wide:expr;)*) => {$(
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        fn $imp<const FMA: bool, const LANES: usize>(
+            inp: &[f32],
+            c_in: usize,
+            w: &[f32],
+            bias: Option<&[f32]>,
+            co0: usize,
+            out: &mut [f32],
+            store: Store,
+        ) {
+            if LANES == 16 && $wide {
+                fwd_block::<$co, XW_WIDE, { XW_WIDE + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
+            } else {
+                fwd_block::<$co, XW, { XW + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
+            }
+        }
+        per_level! {
+            fn $name(
+                inp: &[f32],
+                c_in: usize,
+                w: &[f32],
+                bias: Option<&[f32]>,
+                co0: usize,
+                out: &mut [f32],
+                store: Store<'_>,
+            ) => $imp::<LANES>
+        }
+    )*};
+}
+
+fwd_blocks! {
+    fwd4, fwd4_impl, 4, true;
+    fwd3, fwd3_impl, 3, false;
+    fwd2, fwd2_impl, 2, true;
+    fwd1, fwd1_impl, 1, true;
+}
+
+/// Output channels `co0..co0 + CO` of [`forward`], `XW` pixels of a row at a time. `XW2` is
+/// `XW + 2` (a row segment and its two neighbours), a parameter so that the row is an array.
 #[inline(always)]
-fn fwd_block<const CO: usize, const FMA: bool>(
+fn fwd_block<const CO: usize, const XW: usize, const XW2: usize, const FMA: bool>(
     inp: &[f32],
     c_in: usize,
     w: &[f32],
@@ -229,7 +290,7 @@ fn fwd_block<const CO: usize, const FMA: bool>(
     co0: usize,
     out: &mut [f32],
     store: Store,
-) -> usize {
+) {
     // The block's 9 taps of every input channel, gathered once: with every index below a
     // constant, no bounds check sits between the multiply-adds, and LLVM keeps `acc` in
     // registers (with a checked load per weight it stored all of `acc` back to the stack after
@@ -238,6 +299,7 @@ fn fwd_block<const CO: usize, const FMA: bool>(
         c_in <= MAX_C,
         "conv layers have at most {MAX_C} input channels"
     );
+    const { assert!(XW2 == XW + 2) };
     let taps: [[[f32; 9]; CO]; MAX_C] = std::array::from_fn(|ci| {
         std::array::from_fn(|j| {
             if ci < c_in {
@@ -258,8 +320,7 @@ fn fwd_block<const CO: usize, const FMA: bool>(
             for (ci, taps) in taps.iter().enumerate().take(c_in) {
                 let plane = &inp[ci * PLANE..(ci + 1) * PLANE];
                 for ky in 0..3 {
-                    let row: &[f32; XW + 2] =
-                        plane[(y + ky) * PW + x0..][..XW + 2].try_into().unwrap();
+                    let row: &[f32; XW2] = plane[(y + ky) * PW + x0..][..XW2].try_into().unwrap();
                     for kx in 0..3 {
                         let seg: &[f32; XW] = row[kx..kx + XW].try_into().unwrap();
                         for (a, t) in acc.iter_mut().zip(taps) {
@@ -294,7 +355,6 @@ fn fwd_block<const CO: usize, const FMA: bool>(
             }
         }
     }
-    CO
 }
 
 /// The weights of the input-gradient pass: `wt[ci, co, ky, kx] = w[co, ci, 2−ky, 2−kx]`, so that
@@ -336,6 +396,8 @@ fn weight_grad_impl<const FMA: bool>(
     debug_assert_eq!(dw.len(), c_out * c_in * 9);
     let mut co = 0;
     while co < c_out {
+        // Blocks of 2 output channels (18 sums in registers); blocks of 3 (27 sums) spilled:
+        // 24 GFLOP/s against 65-72.
         co += if c_out - co >= 2 {
             wgrad_block::<2, FMA>(inp, c_in, g, co, dw)
         } else {
