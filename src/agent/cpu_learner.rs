@@ -281,6 +281,9 @@ struct DenseKept {
     g_dec: Vec<f32>,
     h3: Vec<f32>,
     gphi: [[f32; LATENT]; GROUP],
+    /// h3′ of the target pass f′(s′) of each sample (its TD target's φ′ comes from one
+    /// [`enc_dense_many`] over the group).
+    h3_next: Vec<f32>,
 }
 
 impl DenseKept {
@@ -291,6 +294,7 @@ impl DenseKept {
             g_dec: vec![0.0; GROUP * BOT * HW],
             h3: vec![0.0; GROUP * BOT * HW],
             gphi: [[0.0; LATENT]; GROUP],
+            h3_next: vec![0.0; GROUP * BOT * HW],
         }
     }
 }
@@ -448,7 +452,13 @@ fn conv_backward(
 
 /// f(s): u8 frame → φ, leaving h1..h3 in `wk`.
 fn encoder(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
+    encoder_convs(simd, net, frame, wk);
     let w = |i| ten(net, &NET_OFF, i);
+    enc_dense(simd, &wk.h3, w(t::EFW), w(t::EFB), &mut wk.phi);
+}
+
+/// f(s) up to its dense layer: u8 frame → h1..h3 in `wk`.
+fn encoder_convs(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
     for c in 0..3 {
         for y in 0..H {
             let src = &frame[(c * H + y) * W..][..W];
@@ -461,7 +471,6 @@ fn encoder(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
     conv_forward(simd, net, E1, &wk.x, &mut wk.h1, Store::Relu);
     conv_forward(simd, net, E2, &wk.h1, &mut wk.h2, Store::Relu);
     conv_forward(simd, net, E3, &wk.h2, &mut wk.h3, Store::Relu);
-    enc_dense(simd, &wk.h3, w(t::EFW), w(t::EFB), &mut wk.phi);
 }
 
 per_level! {
@@ -487,6 +496,41 @@ fn enc_dense_impl<const FMA: bool>(h3: &[f32], fw: &[f32], fb: &[f32], phi: &mut
     }
     for k in 0..LATENT {
         phi[k] = acc[k].max(0.0);
+    }
+}
+
+per_level! {
+    /// [`enc_dense`] for `phi.len()` samples at once (h3 of each unpadded in `h3s`, one after
+    /// another): W is read once for all of them, and each φ_k sums in `enc_dense`'s order.
+    fn enc_dense_many(h3s: &[f32], fw: &[f32], fb: &[f32], phi: &mut [[f32; LATENT]]) => enc_dense_many_impl
+}
+
+#[inline(always)]
+fn enc_dense_many_impl<const FMA: bool>(
+    h3s: &[f32],
+    fw: &[f32],
+    fb: &[f32],
+    phi: &mut [[f32; LATENT]],
+) {
+    let m = phi.len();
+    assert!(m <= GROUP && h3s.len() >= m * BOT * HW);
+    let mut acc = [[0.0f32; LATENT]; GROUP];
+    for a in acc.iter_mut().take(m) {
+        a.copy_from_slice(fb);
+    }
+    for i in 0..BOT * HW {
+        let wr: &[f32; LATENT] = fw[i * LATENT..(i + 1) * LATENT].try_into().unwrap();
+        for (s, a) in acc.iter_mut().enumerate().take(m) {
+            let h = h3s[s * BOT * HW + i];
+            for k in 0..LATENT {
+                a[k] = madd::<FMA>(h, wr[k], a[k]);
+            }
+        }
+    }
+    for (p, a) in phi.iter_mut().zip(&acc) {
+        for k in 0..LATENT {
+            p[k] = a[k].max(0.0);
+        }
     }
 }
 
@@ -604,9 +648,10 @@ fn enc_dense_back_impl<const FMA: bool>(
 }
 
 per_level! {
-    /// ∂W of both dense layers for a group's kept samples, in sample order per element: the
-    /// decoder's ∂W[k, j] += φ_k·g_j (`[16, 8192]`) and the encoder's ∂W[i, k] += h3_i·∂φ_k
-    /// (`[8192, 16]`), each element held in registers across the samples.
+    /// ∂W of both dense layers for a group's kept samples, written: the decoder's
+    /// ∂W[k, j] = Σ_s φ_k·g_j (`[16, 8192]`) and the encoder's ∂W[i, k] = Σ_s h3_i·∂φ_k
+    /// (`[8192, 16]`), each element summed from 0 in sample order in registers (what adding
+    /// sample by sample to a zeroed tensor gives, bit for bit, without zeroing 1 MiB first).
     fn dense_weight_grads(kept: &DenseKept, dec_dw: &mut [f32], enc_dw: &mut [f32]) => dense_weight_grads_impl
 }
 
@@ -620,7 +665,7 @@ fn dense_weight_grads_impl<const FMA: bool>(
     for j0 in (0..BOT * HW).step_by(W) {
         for k in 0..LATENT {
             let dr: &mut [f32; W] = (&mut dec_dw[k * BOT * HW + j0..][..W]).try_into().unwrap();
-            let mut acc = *dr;
+            let mut acc = [0.0f32; W];
             for s in 0..m {
                 let p = kept.phi[s][k];
                 let gs: &[f32; W] = kept.g_dec[s * BOT * HW + j0..][..W].try_into().unwrap();
@@ -633,7 +678,7 @@ fn dense_weight_grads_impl<const FMA: bool>(
     }
     for i in 0..BOT * HW {
         let dr: &mut [f32; LATENT] = (&mut enc_dw[i * LATENT..][..LATENT]).try_into().unwrap();
-        let mut acc = *dr;
+        let mut acc = [0.0f32; LATENT];
         for s in 0..m {
             let h = kept.h3[s * BOT * HW + i];
             let gp = &kept.gphi[s];
@@ -942,17 +987,28 @@ impl CpuLearner {
             .zip(self.group_grads[..groups].par_iter_mut())
             .enumerate()
             .map(|(gi, (wk, g))| {
-                g.fill(0.0);
+                // Zero the group's sums but the two dense ∂W, which `dense_weight_grads` writes
+                // (not adds to) once the group's samples are kept.
+                g[..NET_OFF[t::EFW]].fill(0.0);
+                g[NET_OFF[t::EFW + 1]..NET_OFF[t::DFW]].fill(0.0);
+                g[NET_OFF[t::DFW + 1]..].fill(0.0);
                 wk.kept.samples = 0;
                 let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
                 let mut deltas = Vec::with_capacity(rows.len());
                 let mut sq = 0.0f32;
-                for i in rows {
-                    // The TD target from the target networks (f′, V′) on s′, in the same scratch.
+                // The TD targets from the target networks (f′, V′) on s′: the convs sample by
+                // sample in the same scratch, the dense layer for the group at once.
+                for (s, i) in rows.clone().enumerate() {
                     let f_next = &b.s_next[i * FRAME_LEN..(i + 1) * FRAME_LEN];
-                    encoder(simd, target, f_next, &mut wk.e);
-                    let (phi_next, r, done) = (wk.e.phi, b.r[i], b.terminal[i]);
-                    let yi = td_target(target, gamma, &phi_next, r, done, &mut wk.vh);
+                    encoder_convs(simd, target, f_next, &mut wk.e);
+                    unpad_planes(&wk.e.h3, &mut wk.kept.h3_next[s * BOT * HW..][..BOT * HW]);
+                }
+                let mut phi_next = [[0.0f32; LATENT]; GROUP];
+                let (fw, fb) = (ten(target, &NET_OFF, t::EFW), ten(target, &NET_OFF, t::EFB));
+                enc_dense_many(simd, &wk.kept.h3_next, fw, fb, &mut phi_next[..rows.len()]);
+                for (s, i) in rows.enumerate() {
+                    let (r, done) = (b.r[i], b.terminal[i]);
+                    let yi = td_target(target, gamma, &phi_next[s], r, done, &mut wk.vh);
                     let f = &b.s[i * FRAME_LEN..(i + 1) * FRAME_LEN];
                     let wi = b.weight[i];
                     let (d, s) = pixel_sample(simd, net, &prep, f, yi, wi, coef, wk, g);
