@@ -5,9 +5,11 @@
 //! `tests/learner.rs` compares the two), about 5x faster on a CPU than burn's `flex` backend:
 //!
 //! - the convolutions are [`super::conv`]'s row kernels, compiled for the CPU's [`Simd`] level;
-//! - each sample runs its target pass (f′, V′ on s′ for its TD target) and its whole forward and
-//!   backward pass at once, in one reused scratch, so its ~0.9 MB of activations stay in the
-//!   core's L2 cache;
+//! - each sample runs its whole forward and backward pass at once, in one reused scratch, so its
+//!   ~0.9 MB of activations stay in the core's L2 cache; what reads a 512 KiB dense weight runs
+//!   once per group of [`GROUP`] samples instead: the target pass's dense layer (f′ on s′ for
+//!   the TD targets, [`enc_dense_many`]) and both dense layers' ∂W ([`dense_weight_grads`]),
+//!   each element summed in the per-sample order, so the bits are those of a per-sample loop;
 //! - samples are split into fixed groups of [`GROUP`], each accumulating its own gradients, summed
 //!   in group order: the result does not depend on the number of threads.
 //!
