@@ -16,6 +16,15 @@ fi
 export LAGRASP_BIN="${LAGRASP_BIN:-$root/target/release/lagrasp}"
 [ -x "$LAGRASP_BIN" ] || (cd "$root" && cargo build --release)
 start=$SECONDS
-( cd "$here" && VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" maturin develop --release --quiet )
-echo "python/test.sh: lagrasp._native built and installed in $((SECONDS - start)) s"
+# Cargo's own lines say what compiled: on a target/ that `cargo test --release` built, only pyo3,
+# numpy and this crate should (printed, with the time, so CI's log shows a rebuild if one happens).
+log="$(mktemp)"
+trap 'rm -f "$log"' EXIT
+if ! ( cd "$here" && VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" maturin develop --release ) >"$log" 2>&1; then
+  cat "$log"
+  echo "python/test.sh: maturin develop failed" >&2
+  exit 1
+fi
+compiled=$(sed -n 's/^ *Compiling \([^ ]*\) .*/\1/p' "$log" | sort -u | tr '\n' ' ')
+echo "python/test.sh: lagrasp._native built and installed in $((SECONDS - start)) s; compiled: ${compiled:-nothing}"
 ( cd "$here" && "$venv/bin/python" -m pytest -q tests "$@" )
