@@ -267,13 +267,14 @@ struct Work {
     vh: [f32; HEAD_HIDDEN],
     ga: Vec<f32>,
     gb: Vec<f32>,
-    /// The dense layers' outer-product factors of the group's samples so far, for their ∂W
-    /// ([`dense_weight_grads`]).
+    /// What the group's samples so far keep for the once-per-group dense work: the dense
+    /// layers' outer-product factors ([`dense_weight_grads`]) and the target pass's h3′.
     kept: DenseKept,
 }
 
 /// Per sample of a group: φ and ∂(d0's pre-activation) for the decoder dense layer's
-/// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k.
+/// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k;
+/// and h3′ of the target pass.
 /// Stored unpadded (`(c·H + y)·W + x`); the products are summed once per group, sample by sample,
 /// so each ∂W element sees the same multiply-adds in the same order as a per-sample update while
 /// the two 512 KiB ∂W tensors are read and written once per group instead of once per sample.
