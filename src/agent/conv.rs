@@ -215,24 +215,14 @@ pub fn forward(
         // sum runs in the same order whatever the block, so the blocking changes no bit of the
         // result. Each block size is its own function per level: inlined together into one,
         // LLVM spilled the sums of the 4-channel block at 4 registers per row (16 GFLOP/s).
-        co += match c_out - co {
-            n if n >= 4 => {
-                fwd4(simd, inp, c_in, w, bias, co, out, store);
-                4
-            }
-            3 => {
-                fwd3(simd, inp, c_in, w, bias, co, out, store);
-                3
-            }
-            2 => {
-                fwd2(simd, inp, c_in, w, bias, co, out, store);
-                2
-            }
-            _ => {
-                fwd1(simd, inp, c_in, w, bias, co, out, store);
-                1
-            }
-        };
+        let n = (c_out - co).min(4);
+        match n {
+            4 => fwd4(simd, inp, c_in, w, bias, co, out, store),
+            3 => fwd3(simd, inp, c_in, w, bias, co, out, store),
+            2 => fwd2(simd, inp, c_in, w, bias, co, out, store),
+            _ => fwd1(simd, inp, c_in, w, bias, co, out, store),
+        }
+        co += n;
     }
 }
 

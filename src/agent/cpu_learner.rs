@@ -267,8 +267,9 @@ struct Work {
     vh: [f32; HEAD_HIDDEN],
     ga: Vec<f32>,
     gb: Vec<f32>,
-    /// What the group's samples so far keep for the once-per-group dense work: the dense
-    /// layers' outer-product factors ([`dense_weight_grads`]) and the target pass's h3′.
+    /// What the group's samples keep for the once-per-group dense work, at their index in the
+    /// group: the dense layers' outer-product factors ([`dense_weight_grads`]) and the target
+    /// pass's h3′.
     kept: DenseKept,
 }
 
@@ -279,7 +280,6 @@ struct Work {
 /// so each ∂W element sees the same multiply-adds in the same order as a per-sample update while
 /// the two 512 KiB ∂W tensors are read and written once per group instead of once per sample.
 struct DenseKept {
-    samples: usize,
     phi: [[f32; LATENT]; GROUP],
     g_dec: Vec<f32>,
     h3: Vec<f32>,
@@ -292,7 +292,6 @@ struct DenseKept {
 impl DenseKept {
     fn new() -> Self {
         Self {
-            samples: 0,
             phi: [[0.0; LATENT]; GROUP],
             g_dec: vec![0.0; GROUP * BOT * HW],
             h3: vec![0.0; GROUP * BOT * HW],
@@ -651,20 +650,20 @@ fn enc_dense_back_impl<const FMA: bool>(
 }
 
 per_level! {
-    /// ∂W of both dense layers for a group's kept samples, written: the decoder's
+    /// ∂W of both dense layers for a group's first `m` kept samples, written: the decoder's
     /// ∂W[k, j] = Σ_s φ_k·g_j (`[16, 8192]`) and the encoder's ∂W[i, k] = Σ_s h3_i·∂φ_k
     /// (`[8192, 16]`), each element summed from 0 in sample order in registers (what adding
     /// sample by sample to a zeroed tensor gives, bit for bit, without zeroing 1 MiB first).
-    fn dense_weight_grads(kept: &DenseKept, dec_dw: &mut [f32], enc_dw: &mut [f32]) => dense_weight_grads_impl
+    fn dense_weight_grads(kept: &DenseKept, m: usize, dec_dw: &mut [f32], enc_dw: &mut [f32]) => dense_weight_grads_impl
 }
 
 #[inline(always)]
 fn dense_weight_grads_impl<const FMA: bool>(
     kept: &DenseKept,
+    m: usize,
     dec_dw: &mut [f32],
     enc_dw: &mut [f32],
 ) {
-    let m = kept.samples;
     for j0 in (0..BOT * HW).step_by(W) {
         for k in 0..LATENT {
             let dr: &mut [f32; W] = (&mut dec_dw[k * BOT * HW + j0..][..W]).try_into().unwrap();
@@ -768,7 +767,8 @@ fn actor_head(actor: &[f32], phi: &[f32; LATENT], h: &mut [f32; HEAD_HIDDEN]) ->
     })
 }
 
-/// Forward and backward pass of one pixel sample for Eq. 5, gradients added to `grads`.
+/// Forward and backward pass of one pixel sample for Eq. 5, gradients added to `grads` (but for
+/// the dense ∂W: the factors are kept at `slot`, the sample's index in its group).
 /// Returns (δ, Σ (rec − s)²).
 #[allow(clippy::too_many_arguments)]
 fn pixel_sample(
@@ -780,6 +780,7 @@ fn pixel_sample(
     weight: f32,
     coef: Coef,
     wk: &mut Work,
+    slot: usize,
     g: &mut [f32],
 ) -> (f32, f32) {
     let w = |i| ten(net, &NET_OFF, i);
@@ -814,7 +815,6 @@ fn pixel_sample(
     conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
     conv_backward(simd, D1, &prep.d1t, &wk.d0, &wk.gb, g, Some(&mut wk.ga));
     let mut gphi = [0.0f32; LATENT];
-    let slot = wk.kept.samples;
     wk.kept.phi[slot] = wk.e.phi;
     unpad_planes(&wk.ga, &mut wk.kept.g_dec[slot * BOT * HW..][..BOT * HW]);
     let (_, db) = grad_of(g, t::DFW);
@@ -833,7 +833,6 @@ fn pixel_sample(
     }
     wk.kept.gphi[slot] = gphi;
     unpad_planes(&wk.e.h3, &mut wk.kept.h3[slot * BOT * HW..][..BOT * HW]);
-    wk.kept.samples += 1;
     let (_, db) = grad_of(g, t::EFW);
     enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, db, &mut wk.gb);
     conv_backward(simd, E3, &prep.e3t, &wk.e.h2, &wk.gb, g, Some(&mut wk.ga));
@@ -995,7 +994,6 @@ impl CpuLearner {
                 g[..NET_OFF[t::EFW]].fill(0.0);
                 g[NET_OFF[t::EFW + 1]..NET_OFF[t::DFW]].fill(0.0);
                 g[NET_OFF[t::DFW + 1]..].fill(0.0);
-                wk.kept.samples = 0;
                 let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
                 let mut deltas = Vec::with_capacity(rows.len());
                 let mut sq = 0.0f32;
@@ -1014,16 +1012,16 @@ impl CpuLearner {
                     let yi = td_target(target, gamma, &phi_next[s], r, done, &mut wk.vh);
                     let f = &b.s[i * FRAME_LEN..(i + 1) * FRAME_LEN];
                     let wi = b.weight[i];
-                    let (d, s) = pixel_sample(simd, net, &prep, f, yi, wi, coef, wk, g);
+                    let (d, sq_s) = pixel_sample(simd, net, &prep, f, yi, wi, coef, wk, s, g);
                     deltas.push(d);
-                    sq += s;
+                    sq += sq_s;
                 }
                 // The dense layers' ∂W, deferred to here (DenseKept); the two tensors are apart
                 // in `g` (decoder's after the encoder's).
                 let (lo, hi) = g.split_at_mut(NET_OFF[t::DFW]);
                 let enc_dw = &mut lo[NET_OFF[t::EFW]..NET_OFF[t::EFW + 1]];
                 let dec_dw = &mut hi[..NET_OFF[t::DFW + 1] - NET_OFF[t::DFW]];
-                dense_weight_grads(simd, &wk.kept, dec_dw, enc_dw);
+                dense_weight_grads(simd, &wk.kept, deltas.len(), dec_dw, enc_dw);
                 (deltas, sq)
             })
             .collect();
