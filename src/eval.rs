@@ -214,9 +214,209 @@ pub fn record_episode(
     }
 }
 
+/// One step of a traced evaluation (`eval --trace`): the state an action was chosen in, the
+/// action, and the critic's V(φ_t) of that state where a critic was given (`--critic DIR`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TraceStep {
+    pub env: usize,
+    /// The episode's index within its environment (0, 1, ...).
+    pub episode: usize,
+    /// t, the step within the episode.
+    pub step: u32,
+    pub shoulder_deg: f32,
+    /// Shoulder angle at which the hand centre would sit at the glass.
+    pub glass_deg: f32,
+    /// Distance from the hand centre to the glass centre in the table plane [m].
+    pub hand_glass_m: f32,
+    pub glass_tilt_deg: f32,
+    pub finger_contacts: u32,
+    pub action: [f32; 2],
+    pub value: Option<f32>,
+}
+
+/// Records every step of an evaluation, to find out what a policy does (where the arm goes,
+/// whether the hand closes, what the critic thinks of the states on the way), for example why
+/// a run parks. The critic is any run's networks: its own encoder maps the frame to its φ.
+pub struct Tracer {
+    critic: Option<(Box<Learner>, Box<Renderer>)>,
+    frames: Vec<u8>,
+    last_step: Vec<Option<u32>>,
+    episode: Vec<usize>,
+    pub steps: Vec<TraceStep>,
+}
+
+impl Tracer {
+    pub fn new(critic: Option<(Learner, Renderer)>) -> Self {
+        Self {
+            critic: critic.map(|(l, r)| (Box::new(l), Box::new(r))),
+            frames: Vec::new(),
+            last_step: Vec::new(),
+            episode: Vec::new(),
+            steps: Vec::new(),
+        }
+    }
+
+    /// Records the state of every environment of `env` before it takes `actions`.
+    pub fn record(&mut self, env: &VecEnv, actions: &[[f32; 2]]) -> anyhow::Result<()> {
+        let n = env.len();
+        self.last_step.resize(n, None);
+        self.episode.resize(n, 0);
+        let values = match &mut self.critic {
+            Some((learner, renderer)) => {
+                env.render(renderer, &mut self.frames)?;
+                let phi = learner.encode(&self.frames)?;
+                Some(learner.value(&phi)?)
+            }
+            None => None,
+        };
+        for (i, w) in env.worlds().iter().enumerate() {
+            let t = w.episode_steps();
+            if self.last_step[i].is_some_and(|last| t <= last) {
+                self.episode[i] += 1;
+            }
+            self.last_step[i] = Some(t);
+            let p = w.privileged();
+            let d = p.hand_centre - p.glass;
+            self.steps.push(TraceStep {
+                env: i,
+                episode: self.episode[i],
+                step: t,
+                shoulder_deg: p.shoulder_deg,
+                glass_deg: p.glass_deg,
+                hand_glass_m: (d.x * d.x + d.z * d.z).sqrt(),
+                glass_tilt_deg: p.glass_tilt_deg,
+                finger_contacts: w.finger_contacts(),
+                action: actions[i],
+                value: values.as_ref().map(|v| v[i]),
+            });
+        }
+        Ok(())
+    }
+
+    /// Writes the steps of the episodes in `records` (those [`run_episodes_with`] kept, in
+    /// (env, episode) order) as CSV, each row with its episode's outcome.
+    pub fn write_csv(
+        &self,
+        path: &std::path::Path,
+        records: &[EpisodeRecord],
+    ) -> anyhow::Result<()> {
+        use anyhow::Context;
+        use std::io::Write;
+        let mut outcome = std::collections::HashMap::new();
+        let mut count: Vec<usize> = Vec::new();
+        for r in records {
+            if count.len() <= r.env {
+                count.resize(r.env + 1, 0);
+            }
+            outcome.insert((r.env, count[r.env]), *r);
+            count[r.env] += 1;
+        }
+        let mut text = String::from(
+            "env,episode,step,shoulder_deg,glass_deg,hand_glass_m,glass_tilt_deg,finger_contacts,\
+             a_shoulder,a_hand,value,success,toppled,ext_return\n",
+        );
+        for s in &self.steps {
+            let Some(r) = outcome.get(&(s.env, s.episode)) else {
+                continue; // an episode past its environment's quota, or unfinished
+            };
+            let v = s.value.map_or(String::new(), |v| v.to_string());
+            text.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{v},{},{},{}\n",
+                s.env,
+                s.episode,
+                s.step,
+                s.shoulder_deg,
+                s.glass_deg,
+                s.hand_glass_m,
+                s.glass_tilt_deg,
+                s.finger_contacts,
+                s.action[0],
+                s.action[1],
+                u8::from(r.success),
+                u8::from(r.toppled),
+                r.ext_return
+            ));
+        }
+        let tmp = path.with_extension("csv.tmp");
+        std::fs::File::create(&tmp)
+            .and_then(|mut f| f.write_all(text.as_bytes()))
+            .with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_trace_numbers_each_kept_episode_step_by_step_and_sees_the_grasps() {
+        let scene = SceneSpec::load_or_default(None).unwrap();
+        let (envs, episodes, seed) = (2, 6, 5);
+        let mut policy =
+            EvalPolicy::Baseline(BaselinePolicy::parse("scripted", envs, seed).unwrap());
+        let mut tracer = Tracer::new(None);
+        let records = run_episodes_with(&scene, episodes, envs, seed, 1, |env, out| {
+            policy.act(env, out)?;
+            tracer.record(env, out)
+        })
+        .unwrap();
+        let dir = std::env::temp_dir().join(format!("lagrasp-trace-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("trace.csv");
+        tracer.write_csv(&path, &records).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        let rows: Vec<Vec<f32>> = text
+            .lines()
+            .skip(1)
+            .map(|l| {
+                l.split(',')
+                    .map(|x| x.parse().unwrap_or(f32::NAN))
+                    .collect()
+            })
+            .collect();
+        // Every kept episode appears with its steps 0..steps in order, and nothing else does.
+        let mut per_env = vec![0usize; envs];
+        let mut at = 0;
+        for r in &records {
+            let ep = per_env[r.env];
+            per_env[r.env] += 1;
+            let mine: Vec<&Vec<f32>> = rows
+                .iter()
+                .filter(|x| x[0] as usize == r.env && x[1] as usize == ep)
+                .collect();
+            assert_eq!(mine.len(), r.steps as usize, "env {} episode {ep}", r.env);
+            for (t, x) in mine.iter().enumerate() {
+                assert_eq!(x[2] as usize, t);
+                assert_eq!(x[11] as u8, u8::from(r.success));
+                assert!(x[10].is_nan(), "no critic, no value");
+            }
+            at += mine.len();
+        }
+        assert_eq!(at, rows.len());
+        // The oracle grasps: each success ends with the hand at the glass and a closing action
+        // (the fingers touch it only after that last action, so the recorded state has none).
+        let wins: Vec<_> = records.iter().filter(|r| r.success).collect();
+        assert!(
+            !wins.is_empty(),
+            "the scripted policy should grasp some of {episodes}"
+        );
+        for x in rows.iter().filter(|x| x[11] == 1.0) {
+            let last = rows
+                .iter()
+                .filter(|y| y[0] == x[0] && y[1] == x[1])
+                .map(|y| y[2])
+                .fold(0.0, f32::max);
+            if x[2] == last {
+                assert!(
+                    x[9] > 0.0,
+                    "the hand closes on a success's last step: {x:?}"
+                );
+                assert!(x[5] < 0.05, "hand at the glass before a success: {x:?}");
+            }
+        }
+    }
 
     #[test]
     fn action_noise_is_seeded_clipped_and_off_at_zero() {

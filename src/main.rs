@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use lagrasp::eval::{run_episodes_with, ActionNoise, EvalPolicy, EvalSummary};
+use lagrasp::eval::{run_episodes_with, ActionNoise, EvalPolicy, EvalSummary, Tracer};
 use lagrasp::gpu::{ComputeDevice, DeviceChoice};
 use lagrasp::policy::BaselinePolicy;
 use lagrasp::render::{save_grid_png, Renderer, FRAME_LEN};
@@ -108,6 +108,13 @@ enum Cmd {
         /// 0.35): what the policy is worth under the training behaviour's noise.
         #[arg(long, default_value_t = 0.0)]
         noise: f32,
+        /// Write every step of the kept episodes as CSV: shoulder and glass angles, hand-glass
+        /// distance, tilt, finger contacts, the action, V(φ) (with --critic) and the outcome.
+        #[arg(long)]
+        trace: Option<PathBuf>,
+        /// A run folder whose critic V (through its own encoder) scores each traced state.
+        #[arg(long, requires = "trace")]
+        critic: Option<PathBuf>,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -653,6 +660,8 @@ fn main() -> Result<()> {
             episodes,
             envs,
             noise,
+            trace,
+            critic,
             json,
         } => {
             anyhow::ensure!(
@@ -665,6 +674,14 @@ fn main() -> Result<()> {
             let dev = device.resolve()?;
             let mut pol = EvalPolicy::parse(&policy, envs, common.seed, &scene, &dev)?;
             let mut noise = ActionNoise::new(noise, common.seed);
+            let critic = match &critic {
+                Some(dir) => Some((
+                    lagrasp::run_dir::load_policy(dir, &dev)?,
+                    Renderer::new(&dev, &scene)?,
+                )),
+                None => None,
+            };
+            let mut tracer = trace.as_ref().map(|_| Tracer::new(critic));
             let t0 = std::time::Instant::now();
             let records = run_episodes_with(
                 &scene,
@@ -675,9 +692,15 @@ fn main() -> Result<()> {
                 |env, out| {
                     pol.act(env, out)?;
                     noise.apply(out);
+                    if let Some(t) = &mut tracer {
+                        t.record(env, out)?;
+                    }
                     Ok(())
                 },
             )?;
+            if let (Some(t), Some(path)) = (&tracer, &trace) {
+                t.write_csv(path, &records)?;
+            }
             let s = EvalSummary::from_records(&records);
             if json {
                 println!("{}", serde_json::to_string(&s)?);
