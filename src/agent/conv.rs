@@ -31,6 +31,8 @@ pub const PLANE: usize = (H + 2) * PW;
 /// registers in all).
 const XW_WIDE: usize = 64;
 const XW: usize = 32;
+/// The 4-channel block's row with AVX2 (8 lanes, 16 registers).
+const XW_AVX2: usize = 16;
 /// Channels of the widest layer (Fig. 1: 16).
 const MAX_C: usize = 16;
 /// Pixels per weight-gradient accumulator (one 16-lane register).
@@ -244,6 +246,8 @@ macro_rules! fwd_blocks {
         ) {
             if LANES == 16 && $wide {
                 fwd_block::<$co, XW_WIDE, { XW_WIDE + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
+            } else if LANES == 8 && $co == 4 {
+                fwd_block::<$co, XW_AVX2, { XW_AVX2 + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
             } else {
                 fwd_block::<$co, XW, { XW + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
             }
@@ -371,11 +375,11 @@ per_level! {
         c_out: usize,
         dw: &mut [f32],
         db: &mut [f32],
-    ) => weight_grad_impl
+    ) => weight_grad_impl::<LANES>
 }
 
 #[inline(always)]
-fn weight_grad_impl<const FMA: bool>(
+fn weight_grad_impl<const FMA: bool, const LANES: usize>(
     inp: &[f32],
     c_in: usize,
     g: &[f32],
@@ -388,7 +392,19 @@ fn weight_grad_impl<const FMA: bool>(
     while co < c_out {
         // Blocks of 2 output channels (18 sums in registers); blocks of 3 (27 sums) spilled:
         // 24 GFLOP/s against 65-72.
-        co += if c_out - co >= 2 {
+        // With AVX2 (16 registers) even one channel's 9 taps at GW lanes (18 registers)
+        // spill: `wgrad_channel_avx2` keeps 8 of the GW lanes per pass (9 sums), the same
+        // chains.
+        co += if LANES == 8 {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: LANES is 8 only in `weight_grad`'s AVX2 copy, which runs where
+            // `Simd::supported` found AVX2 and FMA.
+            unsafe {
+                wgrad_channel_avx2(inp, c_in, g, co, dw)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            wgrad_block::<1, FMA>(inp, c_in, g, co, dw)
+        } else if c_out - co >= 2 {
             wgrad_block::<2, FMA>(inp, c_in, g, co, dw)
         } else {
             wgrad_block::<1, FMA>(inp, c_in, g, co, dw)
@@ -406,6 +422,60 @@ fn weight_grad_impl<const FMA: bool>(
         }
         *d += acc.iter().sum::<f32>();
     }
+}
+
+/// Output channel `co` of [`weight_grad`] (weights only) with AVX2: the sums of
+/// [`wgrad_block`] in the same order (lane `l` of a tap adds pixel `x0 + l` of every GW-pixel
+/// block in (y, x0) order; the GW lanes are summed in order), 8 of the GW lanes per pass over
+/// the plane; returns 1. Written with intrinsics because LLVM built
+/// the shifted row segments of `wgrad_block` out of shuffles and scalar loads there (5 shuffles
+/// per tap row) instead of loading them: 21-30 GFLOP/s against a peak near 95.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn wgrad_channel_avx2(
+    inp: &[f32],
+    c_in: usize,
+    g: &[f32],
+    co: usize,
+    dw: &mut [f32],
+) -> usize {
+    use std::arch::x86_64::{
+        _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
+    };
+    assert!(inp.len() >= c_in * PLANE && g.len() >= (co + 1) * PLANE);
+    assert!(dw.len() >= (co + 1) * c_in * 9);
+    let gp = g[co * PLANE..].as_ptr();
+    for ci in 0..c_in {
+        let plane = inp[ci * PLANE..].as_ptr();
+        let mut sums = [[0.0f32; GW]; 9];
+        for h in (0..GW).step_by(8) {
+            let mut acc = [_mm256_setzero_ps(); 9];
+            for y in 0..H {
+                for x0 in (h..W).step_by(GW) {
+                    // SAFETY: (y + ky, x0 + kx .. + 8) with x0 + 8 <= W lies inside the padded
+                    // plane (H + 2 rows of PW = W + 2), which the asserts above bound.
+                    unsafe {
+                        let gv = _mm256_loadu_ps(gp.add(at(y, x0)));
+                        for ky in 0..3 {
+                            let r = plane.add((y + ky) * PW + x0);
+                            for kx in 0..3 {
+                                let a = &mut acc[ky * 3 + kx];
+                                *a = _mm256_fmadd_ps(gv, _mm256_loadu_ps(r.add(kx)), *a);
+                            }
+                        }
+                    }
+                }
+            }
+            for (sk, a) in sums.iter_mut().zip(acc) {
+                // SAFETY: h + 8 <= GW.
+                unsafe { _mm256_storeu_ps(sk[h..h + 8].as_mut_ptr(), a) };
+            }
+        }
+        for (k, sk) in sums.iter().enumerate() {
+            dw[(co * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
+        }
+    }
+    1
 }
 
 /// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only); returns `CO`.
