@@ -393,14 +393,20 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
         // Blocks of 2 output channels (18 sums in registers); blocks of 3 (27 sums) spilled:
         // 24 GFLOP/s against 65-72.
         // With AVX2 (16 registers) even one channel's 9 taps at GW lanes (18 registers)
-        // spill: `wgrad_channel_avx2` keeps 8 of the GW lanes per pass (9 sums), the same
+        // spill: `wgrad_rows_avx2` runs one tap row and 8 of the GW lanes per pass, the same
         // chains.
         co += if LANES == 8 {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: LANES is 8 only in `weight_grad`'s AVX2 copy, which runs where
             // `Simd::supported` found AVX2 and FMA.
             unsafe {
-                wgrad_channel_avx2(inp, c_in, g, co, dw)
+                // Pairs (6 sums; the pass's CO planes of g stay in L1: blocks of 3 and 4
+                // channels ran at 35-64 GFLOP/s against 63-69), but 3 channels at once (d4).
+                match c_out - co {
+                    3 => wgrad_rows_avx2::<3>(inp, c_in, g, co, dw),
+                    1 => wgrad_rows_avx2::<1>(inp, c_in, g, co, dw),
+                    _ => wgrad_rows_avx2::<2>(inp, c_in, g, co, dw),
+                }
             }
             #[cfg(not(target_arch = "x86_64"))]
             wgrad_block::<1, FMA>(inp, c_in, g, co, dw)
@@ -424,58 +430,70 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
     }
 }
 
-/// Output channel `co` of [`weight_grad`] (weights only) with AVX2: the sums of
+/// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only) with AVX2: the sums of
 /// [`wgrad_block`] in the same order (lane `l` of a tap adds pixel `x0 + l` of every GW-pixel
-/// block in (y, x0) order; the GW lanes are summed in order), 8 of the GW lanes per pass over
-/// the plane; returns 1. Written with intrinsics because LLVM built
-/// the shifted row segments of `wgrad_block` out of shuffles and scalar loads there (5 shuffles
-/// per tap row) instead of loading them: 21-30 GFLOP/s against a peak near 95.
+/// block in (y, x0) order; the GW lanes are summed in order), one tap row `ky` and 8 of the GW
+/// lanes per pass over the plane (3·CO sums; each row segment loaded once for its 3 taps and
+/// CO channels); returns `CO`. Written with intrinsics because LLVM built `wgrad_block`'s
+/// shifted row segments out of shuffles and scalar loads here (5 shuffles per tap row) instead
+/// of loading them: 21-30 GFLOP/s against a peak near 95.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn wgrad_channel_avx2(
+unsafe fn wgrad_rows_avx2<const CO: usize>(
     inp: &[f32],
     c_in: usize,
     g: &[f32],
-    co: usize,
+    co0: usize,
     dw: &mut [f32],
 ) -> usize {
     use std::arch::x86_64::{
         _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
     };
-    assert!(inp.len() >= c_in * PLANE && g.len() >= (co + 1) * PLANE);
-    assert!(dw.len() >= (co + 1) * c_in * 9);
-    let gp = g[co * PLANE..].as_ptr();
+    assert!(inp.len() >= c_in * PLANE && g.len() >= (co0 + CO) * PLANE);
+    assert!(dw.len() >= (co0 + CO) * c_in * 9);
+    let gp = g[co0 * PLANE..].as_ptr();
     for ci in 0..c_in {
         let plane = inp[ci * PLANE..].as_ptr();
-        let mut sums = [[0.0f32; GW]; 9];
-        for h in (0..GW).step_by(8) {
-            let mut acc = [_mm256_setzero_ps(); 9];
-            for y in 0..H {
-                for x0 in (h..W).step_by(GW) {
-                    // SAFETY: (y + ky, x0 + kx .. + 8) with x0 + 8 <= W lies inside the padded
-                    // plane (H + 2 rows of PW = W + 2), which the asserts above bound.
-                    unsafe {
-                        let gv = _mm256_loadu_ps(gp.add(at(y, x0)));
-                        for ky in 0..3 {
+        let mut sums = [[[0.0f32; GW]; 9]; CO];
+        for ky in 0..3 {
+            for h in (0..GW).step_by(8) {
+                let mut acc = [[_mm256_setzero_ps(); 3]; CO];
+                for y in 0..H {
+                    for x0 in (h..W).step_by(GW) {
+                        // SAFETY: (y + ky, x0 .. x0 + 10) with x0 + 8 <= W lies inside the
+                        // padded plane (H + 2 rows of PW = W + 2), and pixel (y, x0 .. + 8) of
+                        // channel co0 + j inside g: both bounded by the asserts above.
+                        unsafe {
                             let r = plane.add((y + ky) * PW + x0);
-                            for kx in 0..3 {
-                                let a = &mut acc[ky * 3 + kx];
-                                *a = _mm256_fmadd_ps(gv, _mm256_loadu_ps(r.add(kx)), *a);
+                            let seg = [
+                                _mm256_loadu_ps(r),
+                                _mm256_loadu_ps(r.add(1)),
+                                _mm256_loadu_ps(r.add(2)),
+                            ];
+                            for (j, a) in acc.iter_mut().enumerate() {
+                                let gv = _mm256_loadu_ps(gp.add(j * PLANE + at(y, x0)));
+                                for kx in 0..3 {
+                                    a[kx] = _mm256_fmadd_ps(gv, seg[kx], a[kx]);
+                                }
                             }
                         }
                     }
                 }
-            }
-            for (sk, a) in sums.iter_mut().zip(acc) {
-                // SAFETY: h + 8 <= GW.
-                unsafe { _mm256_storeu_ps(sk[h..h + 8].as_mut_ptr(), a) };
+                for (sj, aj) in sums.iter_mut().zip(acc) {
+                    for (kx, a) in aj.into_iter().enumerate() {
+                        // SAFETY: h + 8 <= GW.
+                        unsafe { _mm256_storeu_ps(sj[ky * 3 + kx][h..h + 8].as_mut_ptr(), a) };
+                    }
+                }
             }
         }
-        for (k, sk) in sums.iter().enumerate() {
-            dw[(co * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
+        for (j, taps) in sums.iter().enumerate() {
+            for (k, sk) in taps.iter().enumerate() {
+                dw[((co0 + j) * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
+            }
         }
     }
-    1
+    CO
 }
 
 /// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only); returns `CO`.
