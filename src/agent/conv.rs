@@ -614,6 +614,68 @@ mod tests {
         }
     }
 
+    /// Every FMA level's blocking (AVX-512's 64-pixel rows, AVX2's 16-pixel rows and its
+    /// intrinsic weight gradient) gives the bits of the plain one-channel, fused loop: the same
+    /// sums in the same order, so a run's results do not depend on the CPU it ran on.
+    #[test]
+    fn every_simd_level_gives_the_bits_of_the_plain_fused_loop() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let levels: Vec<Simd> = [Simd::Avx512, Simd::Avx2]
+            .into_iter()
+            .filter(|s| s.supported())
+            .collect();
+        // Fig. 1's seven layers.
+        for (c_in, c_out) in [(3, 16), (16, 8), (8, 4), (4, 4), (4, 8), (8, 16), (16, 3)] {
+            let inp = random_planes(c_in, &mut rng);
+            let g = random_planes(c_out, &mut rng);
+            let w: Vec<f32> = (0..c_out * c_in * 9)
+                .map(|_| rng.random_range(-0.5..0.5))
+                .collect();
+            let b: Vec<f32> = (0..c_out).map(|_| rng.random_range(-0.5..0.5)).collect();
+            let mut want = planes(c_out);
+            for co in 0..c_out {
+                fwd_block::<1, XW, { XW + 2 }, true>(
+                    &inp,
+                    c_in,
+                    &w,
+                    Some(&b),
+                    co,
+                    &mut want,
+                    Store::Relu,
+                );
+            }
+            let (mut want_dw, mut want_db) = (vec![0.25f32; w.len()], vec![0.5f32; c_out]);
+            for co in 0..c_out {
+                wgrad_block::<1, true>(&inp, c_in, &g, co, &mut want_dw);
+            }
+            weight_grad_impl::<true, 16>(
+                &inp,
+                c_in,
+                &g,
+                c_out,
+                &mut vec![0.0; w.len()],
+                &mut want_db,
+            );
+            for &simd in &levels {
+                let mut got = planes(c_out);
+                forward(simd, &inp, c_in, &w, Some(&b), &mut got, c_out, Store::Relu);
+                let (mut dw, mut db) = (vec![0.25f32; w.len()], vec![0.5f32; c_out]);
+                weight_grad(simd, &inp, c_in, &g, c_out, &mut dw, &mut db);
+                let name = simd.name();
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert!(bits(&got) == bits(&want), "{name} forward {c_in}->{c_out}");
+                assert!(
+                    bits(&dw) == bits(&want_dw),
+                    "{name} weight grad {c_in}->{c_out}"
+                );
+                assert!(
+                    bits(&db) == bits(&want_db),
+                    "{name} bias grad {c_in}->{c_out}"
+                );
+            }
+        }
+    }
+
     /// <∂L/∂in, v> and Σ ∂L/∂w·u against the directional derivatives of L = <g, conv(in, w)>.
     #[test]
     fn gradients_are_the_adjoints_of_the_forward_pass() {
