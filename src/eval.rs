@@ -293,6 +293,31 @@ impl Tracer {
         Ok(())
     }
 
+    /// The share of the episodes in `records` (those [`run_episodes_with`] kept) whose shoulder
+    /// stayed within `tol_deg` of its angle at t = 0 in every recorded state: a policy parked at
+    /// its start (RESULTS, session 15: a mean action that closes the hand under
+    /// `close_motion = "hold"`, or pushes into the joint limit, is a fixed point there).
+    pub fn parked_share(&self, records: &[EpisodeRecord], tol_deg: f32) -> f64 {
+        let mut moved = std::collections::HashMap::<(usize, usize), (f32, f32)>::new();
+        for s in &self.steps {
+            let e = moved
+                .entry((s.env, s.episode))
+                .or_insert((s.shoulder_deg, 0.0));
+            e.1 = e.1.max((s.shoulder_deg - e.0).abs());
+        }
+        let mut count = Vec::new();
+        let mut parked = 0usize;
+        for r in records {
+            if count.len() <= r.env {
+                count.resize(r.env + 1, 0);
+            }
+            let ep = count[r.env];
+            count[r.env] += 1;
+            parked += usize::from(moved.get(&(r.env, ep)).is_some_and(|m| m.1 <= tol_deg));
+        }
+        parked as f64 / records.len().max(1) as f64
+    }
+
     /// Writes the steps of the episodes in `records` (those [`run_episodes_with`] kept, in
     /// (env, episode) order) as CSV, each row with its episode's outcome.
     pub fn write_csv(
@@ -416,6 +441,25 @@ mod tests {
                 assert!(x[5] < 0.05, "hand at the glass before a success: {x:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_hand_that_closes_at_the_start_parks_and_a_moving_arm_does_not() {
+        let scene = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
+        let parked = |action: [f32; 2]| {
+            let mut tracer = Tracer::new(None);
+            let records = run_episodes_with(&scene, 4, 2, 9, 1, |env, out| {
+                *out = vec![action; env.len()];
+                tracer.record(env, out)
+            })
+            .unwrap();
+            tracer.parked_share(&records, 1.0)
+        };
+        // `close_motion = "hold"`: closing every step never moves the shoulder.
+        assert_eq!(parked([1.0, 1.0]), 1.0);
+        // Into the joint limit at the start (the window's low end).
+        assert_eq!(parked([-1.0, -1.0]), 1.0);
+        assert_eq!(parked([0.5, -1.0]), 0.0);
     }
 
     #[test]

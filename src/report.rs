@@ -71,17 +71,26 @@ pub struct HeldOut {
     pub success_rate: f64,
     pub topple_rate: f64,
     pub mean_return: f64,
+    /// The share of episodes in which the arm never left its start ([`PARKED_TOL_DEG`];
+    /// `Tracer::parked_share`): the greedy policy's fixed point (RESULTS, session 15). `None`
+    /// in files written before it existed, which are then evaluated again.
+    #[serde(default)]
+    pub parked_rate: Option<f64>,
 }
 
+/// An episode is parked when the shoulder stays within this many degrees of its start.
+pub const PARKED_TOL_DEG: f32 = 1.0;
+
 /// The held-out evaluation of the finished run in `dir`: read from its `held_out.json` when
-/// that has `episodes` episodes of [`HELD_OUT_SEED`], else run on the CPU and saved there.
+/// that has `episodes` episodes of [`HELD_OUT_SEED`] (and a parked rate), else run on the CPU
+/// and saved there.
 /// `None` when `episodes` is 0 or the run has no `policy.bin` or `scene.toml`.
 pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
     let file = dir.join(HELD_OUT_FILE);
     if let Ok(text) = std::fs::read_to_string(&file) {
         let h: HeldOut =
             serde_json::from_str(&text).with_context(|| format!("invalid {}", file.display()))?;
-        if h.seed == HELD_OUT_SEED && h.episodes == episodes {
+        if h.seed == HELD_OUT_SEED && h.episodes == episodes && h.parked_rate.is_some() {
             return Ok(Some(h));
         }
     }
@@ -97,7 +106,11 @@ pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
         renderer: Box::new(crate::render::Renderer::new(&device, &scene)?),
         frames: Vec::new(),
     };
-    let rec = crate::eval::run_episodes(&scene, &mut policy, episodes, 8, HELD_OUT_SEED, 0)?;
+    let mut tracer = crate::eval::Tracer::new(None);
+    let rec = crate::eval::run_episodes_with(&scene, episodes, 8, HELD_OUT_SEED, 0, |env, out| {
+        policy.act(env, out)?;
+        tracer.record(env, out)
+    })?;
     let e = crate::eval::EvalSummary::from_records(&rec);
     let h = HeldOut {
         seed: HELD_OUT_SEED,
@@ -105,6 +118,7 @@ pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
         success_rate: e.success_rate,
         topple_rate: e.topple_rate,
         mean_return: e.mean_return,
+        parked_rate: Some(tracer.parked_share(&rec, PARKED_TOL_DEG)),
     };
     crate::checkpoint::write_atomic(&file, serde_json::to_string_pretty(&h)?.as_bytes())?;
     Ok(Some(h))
@@ -567,7 +581,7 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
          episode | r_int per step | imagined per step | rollout depth: mean, reaching D_max | \
          ITM nodes at the end | live φ units at the end | φ spread (latent_cv) at the end | \
          latent critic loss at the end | mean action at the end: success (return) | \
-         held-out: success (return) |\n\
+         held-out: success (return), parked |\n\
          |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
@@ -596,7 +610,14 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                 format!("{:.0}% ({:+.2})", 100.0 * g.success_rate, g.mean_return)
             });
             let held = r.held_out.map_or("—".into(), |h| {
-                format!("{:.0}% ({:+.2})", 100.0 * h.success_rate, h.mean_return)
+                let parked = h
+                    .parked_rate
+                    .map_or("—".into(), |p| format!("{:.0}%", 100.0 * p));
+                format!(
+                    "{:.0}% ({:+.2}), {parked}",
+                    100.0 * h.success_rate,
+                    h.mean_return
+                )
             });
             t.push_str(&format!(
                 "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {depth} | {} | {live} | {cv} | {lc} | {greedy} | {held} |\n",
@@ -866,6 +887,7 @@ mod tests {
                 success_rate: 0.4,
                 topple_rate: 0.1,
                 mean_return: 2.25,
+                parked_rate: Some(0.35),
             }),
         };
         // `run` in `dir`, with every episode's rollout counts set to `rollouts`.
@@ -892,9 +914,9 @@ mod tests {
         assert_eq!(
             rows,
             [
-                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25) |",
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25), 35% |",
                 "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | — | 3 | — | — | — | — | — |",
-                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25) |",
+                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25), 35% |",
             ]
         );
     }
