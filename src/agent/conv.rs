@@ -400,12 +400,14 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
             // SAFETY: LANES is 8 only in `weight_grad`'s AVX2 copy, which runs where
             // `Simd::supported` found AVX2 and FMA.
             unsafe {
-                // Pairs (6 sums; the pass's CO planes of g stay in L1: blocks of 3 and 4
-                // channels ran at 35-64 GFLOP/s against 63-69), but 3 channels at once (d4).
+                // Pairs, both 8-lane halves of a GW block per pass (12 sums; the pass's CO
+                // planes of g stay in L1: blocks of 3 and 4 channels ran at 35-64 GFLOP/s
+                // against 63-69 for pairs, and pairs at one half per pass 10% slower), but 3
+                // channels at once, one half per pass, for d4.
                 match c_out - co {
-                    3 => wgrad_rows_avx2::<3>(inp, c_in, g, co, dw),
-                    1 => wgrad_rows_avx2::<1>(inp, c_in, g, co, dw),
-                    _ => wgrad_rows_avx2::<2>(inp, c_in, g, co, dw),
+                    3 => wgrad_rows_avx2::<3, 1>(inp, c_in, g, co, dw),
+                    1 => wgrad_rows_avx2::<1, 2>(inp, c_in, g, co, dw),
+                    _ => wgrad_rows_avx2::<2, 2>(inp, c_in, g, co, dw),
                 }
             }
             #[cfg(not(target_arch = "x86_64"))]
@@ -432,14 +434,14 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
 
 /// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only) with AVX2: the sums of
 /// [`wgrad_block`] in the same order (lane `l` of a tap adds pixel `x0 + l` of every GW-pixel
-/// block in (y, x0) order; the GW lanes are summed in order), one tap row `ky` and 8 of the GW
-/// lanes per pass over the plane (3·CO sums; each row segment loaded once for its 3 taps and
-/// CO channels); returns `CO`. Written with intrinsics because LLVM built `wgrad_block`'s
+/// block in (y, x0) order; the GW lanes are summed in order), one tap row `ky` and 8·NH of the
+/// GW lanes per pass over the plane (3·CO·NH sums; each row segment loaded once for its 3 taps
+/// and CO channels); returns `CO`. Written with intrinsics because LLVM built `wgrad_block`'s
 /// shifted row segments out of shuffles and scalar loads here (5 shuffles per tap row) instead
 /// of loading them: 21-30 GFLOP/s against a peak near 95.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn wgrad_rows_avx2<const CO: usize>(
+unsafe fn wgrad_rows_avx2<const CO: usize, const NH: usize>(
     inp: &[f32],
     c_in: usize,
     g: &[f32],
@@ -449,6 +451,7 @@ unsafe fn wgrad_rows_avx2<const CO: usize>(
     use std::arch::x86_64::{
         _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
     };
+    const { assert!(GW.is_multiple_of(8 * NH)) };
     assert!(inp.len() >= c_in * PLANE && g.len() >= (co0 + CO) * PLANE);
     assert!(dw.len() >= (co0 + CO) * c_in * 9);
     let gp = g[co0 * PLANE..].as_ptr();
@@ -456,33 +459,39 @@ unsafe fn wgrad_rows_avx2<const CO: usize>(
         let plane = inp[ci * PLANE..].as_ptr();
         let mut sums = [[[0.0f32; GW]; 9]; CO];
         for ky in 0..3 {
-            for h in (0..GW).step_by(8) {
-                let mut acc = [[_mm256_setzero_ps(); 3]; CO];
+            for h0 in (0..GW).step_by(8 * NH) {
+                let mut acc = [[[_mm256_setzero_ps(); NH]; 3]; CO];
                 for y in 0..H {
-                    for x0 in (h..W).step_by(GW) {
-                        // SAFETY: (y + ky, x0 .. x0 + 10) with x0 + 8 <= W lies inside the
-                        // padded plane (H + 2 rows of PW = W + 2), and pixel (y, x0 .. + 8) of
-                        // channel co0 + j inside g: both bounded by the asserts above.
-                        unsafe {
-                            let r = plane.add((y + ky) * PW + x0);
-                            let seg = [
-                                _mm256_loadu_ps(r),
-                                _mm256_loadu_ps(r.add(1)),
-                                _mm256_loadu_ps(r.add(2)),
-                            ];
-                            for (j, a) in acc.iter_mut().enumerate() {
-                                let gv = _mm256_loadu_ps(gp.add(j * PLANE + at(y, x0)));
-                                for kx in 0..3 {
-                                    a[kx] = _mm256_fmadd_ps(gv, seg[kx], a[kx]);
+                    for x0 in (h0..W).step_by(GW) {
+                        for hh in 0..NH {
+                            let x = x0 + 8 * hh;
+                            // SAFETY: (y + ky, x .. x + 10) with x + 8 <= W lies inside the
+                            // padded plane (H + 2 rows of PW = W + 2), and pixel (y, x .. + 8)
+                            // of channel co0 + j inside g: both bounded by the asserts above.
+                            unsafe {
+                                let r = plane.add((y + ky) * PW + x);
+                                let seg = [
+                                    _mm256_loadu_ps(r),
+                                    _mm256_loadu_ps(r.add(1)),
+                                    _mm256_loadu_ps(r.add(2)),
+                                ];
+                                for (j, a) in acc.iter_mut().enumerate() {
+                                    let gv = _mm256_loadu_ps(gp.add(j * PLANE + at(y, x)));
+                                    for kx in 0..3 {
+                                        a[kx][hh] = _mm256_fmadd_ps(gv, seg[kx], a[kx][hh]);
+                                    }
                                 }
                             }
                         }
                     }
                 }
                 for (sj, aj) in sums.iter_mut().zip(acc) {
-                    for (kx, a) in aj.into_iter().enumerate() {
-                        // SAFETY: h + 8 <= GW.
-                        unsafe { _mm256_storeu_ps(sj[ky * 3 + kx][h..h + 8].as_mut_ptr(), a) };
+                    for (kx, ak) in aj.into_iter().enumerate() {
+                        for (hh, a) in ak.into_iter().enumerate() {
+                            let h = h0 + 8 * hh;
+                            // SAFETY: h + 8 <= GW.
+                            unsafe { _mm256_storeu_ps(sj[ky * 3 + kx][h..h + 8].as_mut_ptr(), a) };
+                        }
                     }
                 }
             }
