@@ -214,6 +214,17 @@ pub fn record_episode(
     }
 }
 
+/// Each of `records` (in [`run_episodes_with`]'s (env, episode) order) with its key
+/// (env, episode index within that env), the key of its [`TraceStep`]s.
+fn keyed(records: &[EpisodeRecord]) -> impl Iterator<Item = ((usize, usize), EpisodeRecord)> + '_ {
+    let mut count = std::collections::HashMap::<usize, usize>::new();
+    records.iter().map(move |r| {
+        let ep = count.entry(r.env).or_insert(0);
+        *ep += 1;
+        ((r.env, *ep - 1), *r)
+    })
+}
+
 /// One step of a traced evaluation (`eval --trace`): the state an action was chosen in, the
 /// action, and the critic's V(φ_t) of that state where a critic was given (`--critic DIR`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -305,16 +316,9 @@ impl Tracer {
                 .or_insert((s.shoulder_deg, 0.0));
             e.1 = e.1.max((s.shoulder_deg - e.0).abs());
         }
-        let mut count = Vec::new();
-        let mut parked = 0usize;
-        for r in records {
-            if count.len() <= r.env {
-                count.resize(r.env + 1, 0);
-            }
-            let ep = count[r.env];
-            count[r.env] += 1;
-            parked += usize::from(moved.get(&(r.env, ep)).is_some_and(|m| m.1 <= tol_deg));
-        }
+        let parked = keyed(records)
+            .filter(|(key, _)| moved.get(key).is_some_and(|m| m.1 <= tol_deg))
+            .count();
         parked as f64 / records.len().max(1) as f64
     }
 
@@ -327,15 +331,7 @@ impl Tracer {
     ) -> anyhow::Result<()> {
         use anyhow::Context;
         use std::io::Write;
-        let mut outcome = std::collections::HashMap::new();
-        let mut count: Vec<usize> = Vec::new();
-        for r in records {
-            if count.len() <= r.env {
-                count.resize(r.env + 1, 0);
-            }
-            outcome.insert((r.env, count[r.env]), *r);
-            count[r.env] += 1;
-        }
+        let outcome: std::collections::HashMap<_, _> = keyed(records).collect();
         let mut text = String::from(
             "env,episode,step,shoulder_deg,glass_deg,hand_glass_m,glass_tilt_deg,finger_contacts,\
              a_shoulder,a_hand,value,success,toppled,ext_return\n",
