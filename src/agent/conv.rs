@@ -393,8 +393,7 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
         // Blocks of 2 output channels (18 sums in registers); blocks of 3 (27 sums) spilled:
         // 24 GFLOP/s against 65-72.
         // With AVX2 (16 registers) even one channel's 9 taps at GW lanes (18 registers)
-        // spill: `wgrad_rows_avx2` runs one tap row and 8 of the GW lanes per pass, the same
-        // chains.
+        // spill: `wgrad_rows_avx2` runs one tap row per pass instead, the same chains.
         co += if LANES == 8 {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: LANES is 8 only in `weight_grad`'s AVX2 copy, which runs where
