@@ -301,10 +301,14 @@ fn warmed_env(
     Ok((env, policy))
 }
 
+/// Windows `bench learner` splits its measurement into.
+const LEARNER_WINDOWS: usize = 5;
+
 /// Learner updates/s on `device`: Eq. 5 (encoder, decoder, critic) at batch `batch` on real
 /// frames (`learner-ae`), and the latent critic + CACLA actor step (`learner-latent`). On the CPU
 /// the same two lines follow for burn's `flex` backend (`learner-ae-burn-flex`, ...) with the
-/// hand-written learner's speed-up over it, measured in the same run.
+/// hand-written learner's speed-up over it, measured in the same run. Each line also has the
+/// ms per update of each of [`LEARNER_WINDOWS`] equal windows, and the fastest of them.
 pub fn learner(
     scene: &SceneSpec,
     device: &crate::gpu::ComputeDevice,
@@ -363,12 +367,22 @@ pub fn learner(
                 Ok(())
             };
             step(&mut l)?; // warm up
+                           // Five equal windows: the mean over all of them, and the fastest window's ms per
+                           // update, which a shared machine's load disturbs least.
             let (mut n, t0) = (0u64, Instant::now());
-            while t0.elapsed().as_secs_f64() < seconds || n == 0 {
-                step(&mut l)?;
-                n += 1;
+            let mut windows = Vec::new();
+            for w in 1..=LEARNER_WINDOWS {
+                let (n0, tw) = (n, Instant::now());
+                while t0.elapsed().as_secs_f64() < seconds * w as f64 / LEARNER_WINDOWS as f64
+                    || n == n0
+                {
+                    step(&mut l)?;
+                    n += 1;
+                }
+                windows.push(tw.elapsed().as_secs_f64() / (n - n0) as f64 * 1e3);
             }
             let secs = t0.elapsed().as_secs_f64();
+            let fastest = windows.iter().copied().fold(f64::INFINITY, f64::min);
             let mut line = json!({
                 "name": format!("{name}{suffix}"),
                 "batch": batch,
@@ -377,6 +391,8 @@ pub fn learner(
                 "learner": l.describe(),
                 "per_s": n as f64 / secs,
                 "ms_per_update": secs / n as f64 * 1e3,
+                "ms_per_update_windows": windows,
+                "ms_per_update_fastest_window": fastest,
             });
             if ae {
                 line["gflop_per_update"] = json!(flop / 1e9);
