@@ -399,14 +399,13 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
             // SAFETY: LANES is 8 only in `weight_grad`'s AVX2 copy, which runs where
             // `Simd::supported` found AVX2 and FMA.
             unsafe {
-                // Pairs, both 8-lane halves of a GW block per pass (12 sums; the pass's CO
-                // planes of g stay in L1: blocks of 3 and 4 channels ran at 35-64 GFLOP/s
-                // against 63-69 for pairs, and pairs at one half per pass 10% slower), but 3
-                // channels at once, one half per pass, for d4.
+                // Pairs (`wgrad_pair_avx2`: 12 sums per pass; the pass's planes of g stay in
+                // L1: blocks of 3 and 4 channels ran at 35-64 GFLOP/s against 63-69 for pairs
+                // of one-row passes), but 3 channels at once, one row and half per pass, for d4.
                 match c_out - co {
                     3 => wgrad_rows_avx2::<3, 1>(inp, c_in, g, co, dw),
                     1 => wgrad_rows_avx2::<1, 2>(inp, c_in, g, co, dw),
-                    _ => wgrad_rows_avx2::<2, 2>(inp, c_in, g, co, dw),
+                    _ => wgrad_pair_avx2(inp, c_in, g, co, dw),
                 }
             }
             #[cfg(not(target_arch = "x86_64"))]
@@ -502,6 +501,105 @@ unsafe fn wgrad_rows_avx2<const CO: usize, const NH: usize>(
         }
     }
     CO
+}
+
+/// Output channels `co0`, `co0 + 1` of [`weight_grad`] with AVX2, the sums of
+/// [`wgrad_rows_avx2`] in the same order: tap rows 0 and 1 in one pass at 8 lanes (12 sums,
+/// each g vector loaded once for both rows and each row segment once for both channels: 8 loads
+/// per 12 FMAs), then row 2 at 16 lanes (12 sums, 10 loads per 12 FMAs); returns 2. 7-8%
+/// faster than three one-row passes (`examples/conv_layers`, interleaved runs).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)] // j, r and kx name channels, tap rows and taps
+unsafe fn wgrad_pair_avx2(
+    inp: &[f32],
+    c_in: usize,
+    g: &[f32],
+    co0: usize,
+    dw: &mut [f32],
+) -> usize {
+    use std::arch::x86_64::{
+        __m256, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
+    };
+    assert!(inp.len() >= c_in * PLANE && g.len() >= (co0 + 2) * PLANE);
+    assert!(dw.len() >= (co0 + 2) * c_in * 9);
+    let g0 = g[co0 * PLANE..].as_ptr();
+    let g1 = g[(co0 + 1) * PLANE..].as_ptr();
+    let store = |sums: &mut [[[f32; GW]; 9]; 2], j: usize, tap: usize, h: usize, a: __m256| {
+        // SAFETY: h + 8 <= GW.
+        unsafe { _mm256_storeu_ps(sums[j][tap][h..h + 8].as_mut_ptr(), a) }
+    };
+    for ci in 0..c_in {
+        let plane = inp[ci * PLANE..].as_ptr();
+        let mut sums = [[[0.0f32; GW]; 9]; 2];
+        // SAFETY (both passes): rows y + ky <= H + 1 and columns x .. x + 10 with x + 8 <= W lie
+        // inside the padded plane (H + 2 rows of PW = W + 2), and pixels (y, x .. x + 8) inside
+        // channels co0 and co0 + 1 of g: the asserts above bound both.
+        for h in (0..GW).step_by(8) {
+            let mut acc = [[[_mm256_setzero_ps(); 3]; 2]; 2];
+            for y in 0..H {
+                for x in (h..W).step_by(GW) {
+                    unsafe {
+                        let gv = [
+                            _mm256_loadu_ps(g0.add(at(y, x))),
+                            _mm256_loadu_ps(g1.add(at(y, x))),
+                        ];
+                        for r in 0..2 {
+                            let row = plane.add((y + r) * PW + x);
+                            for kx in 0..3 {
+                                let sv = _mm256_loadu_ps(row.add(kx));
+                                for j in 0..2 {
+                                    acc[j][r][kx] = _mm256_fmadd_ps(gv[j], sv, acc[j][r][kx]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            for j in 0..2 {
+                for r in 0..2 {
+                    for kx in 0..3 {
+                        store(&mut sums, j, r * 3 + kx, h, acc[j][r][kx]);
+                    }
+                }
+            }
+        }
+        let mut acc = [[[_mm256_setzero_ps(); 2]; 3]; 2];
+        for y in 0..H {
+            for x0 in (0..W).step_by(GW) {
+                for hh in 0..2 {
+                    let x = x0 + 8 * hh;
+                    unsafe {
+                        let row = plane.add((y + 2) * PW + x);
+                        let seg = [
+                            _mm256_loadu_ps(row),
+                            _mm256_loadu_ps(row.add(1)),
+                            _mm256_loadu_ps(row.add(2)),
+                        ];
+                        for (j, gp) in [g0, g1].into_iter().enumerate() {
+                            let gv = _mm256_loadu_ps(gp.add(at(y, x)));
+                            for kx in 0..3 {
+                                acc[j][kx][hh] = _mm256_fmadd_ps(gv, seg[kx], acc[j][kx][hh]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        for j in 0..2 {
+            for kx in 0..3 {
+                for hh in 0..2 {
+                    store(&mut sums, j, 6 + kx, 8 * hh, acc[j][kx][hh]);
+                }
+            }
+        }
+        for (j, taps) in sums.iter().enumerate() {
+            for (k, sk) in taps.iter().enumerate() {
+                dw[((co0 + j) * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
+            }
+        }
+    }
+    2
 }
 
 /// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only); returns `CO`.
