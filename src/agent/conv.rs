@@ -432,11 +432,10 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
 
 /// Output channels `co0..co0 + CO` of [`weight_grad`] (weights only) with AVX2: the sums of
 /// [`wgrad_block`] in the same order (lane `l` of a tap adds pixel `x0 + l` of every GW-pixel
-/// block in (y, x0) order; the GW lanes are summed in order), one tap row `ky` and 8·NH of the
-/// GW lanes per pass over the plane (3·CO·NH sums; each row segment loaded once for its 3 taps
-/// and CO channels); returns `CO`. Written with intrinsics because LLVM built `wgrad_block`'s
-/// shifted row segments out of shuffles and scalar loads here (5 shuffles per tap row) instead
-/// of loading them: 21-30 GFLOP/s against a peak near 95.
+/// block in (y, x0) order; the GW lanes are summed in order), one tap row per pass
+/// ([`wgrad_row_avx2`]); returns `CO`. Written with intrinsics because LLVM built
+/// `wgrad_block`'s shifted row segments out of shuffles and scalar loads here (5 shuffles per
+/// tap row) instead of loading them: 21-30 GFLOP/s against a peak near 95.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn wgrad_rows_avx2<const CO: usize, const NH: usize>(
@@ -446,10 +445,6 @@ unsafe fn wgrad_rows_avx2<const CO: usize, const NH: usize>(
     co0: usize,
     dw: &mut [f32],
 ) -> usize {
-    use std::arch::x86_64::{
-        _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
-    };
-    const { assert!(GW.is_multiple_of(8 * NH)) };
     assert!(inp.len() >= c_in * PLANE && g.len() >= (co0 + CO) * PLANE);
     assert!(dw.len() >= (co0 + CO) * c_in * 9);
     let gp = g[co0 * PLANE..].as_ptr();
@@ -457,57 +452,90 @@ unsafe fn wgrad_rows_avx2<const CO: usize, const NH: usize>(
         let plane = inp[ci * PLANE..].as_ptr();
         let mut sums = [[[0.0f32; GW]; 9]; CO];
         for ky in 0..3 {
-            for h0 in (0..GW).step_by(8 * NH) {
-                let mut acc = [[[_mm256_setzero_ps(); NH]; 3]; CO];
-                for y in 0..H {
-                    for x0 in (h0..W).step_by(GW) {
-                        for hh in 0..NH {
-                            let x = x0 + 8 * hh;
-                            // SAFETY: (y + ky, x .. x + 10) with x + 8 <= W lies inside the
-                            // padded plane (H + 2 rows of PW = W + 2), and pixel (y, x .. + 8)
-                            // of channel co0 + j inside g: both bounded by the asserts above.
-                            unsafe {
-                                let r = plane.add((y + ky) * PW + x);
-                                let seg = [
-                                    _mm256_loadu_ps(r),
-                                    _mm256_loadu_ps(r.add(1)),
-                                    _mm256_loadu_ps(r.add(2)),
-                                ];
-                                for (j, a) in acc.iter_mut().enumerate() {
-                                    let gv = _mm256_loadu_ps(gp.add(j * PLANE + at(y, x)));
-                                    for kx in 0..3 {
-                                        a[kx][hh] = _mm256_fmadd_ps(gv, seg[kx], a[kx][hh]);
-                                    }
-                                }
+            // SAFETY: `plane` starts a whole padded plane and `gp` CO of them (the asserts).
+            unsafe { wgrad_row_avx2::<CO, NH>(plane, gp, ky, &mut sums) };
+        }
+        add_tap_sums(&sums, c_in, ci, co0, dw);
+    }
+    CO
+}
+
+/// Tap row `ky` of [`wgrad_rows_avx2`] over one input plane, 8·NH of the GW lanes per pass
+/// (3·CO·NH sums; each row segment loaded once for its 3 taps and CO channels), into the lanes
+/// of `sums[j][3·ky + kx]`.
+///
+/// # Safety
+/// `plane` must start a padded plane and `gp` CO consecutive ones, and the CPU have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn wgrad_row_avx2<const CO: usize, const NH: usize>(
+    plane: *const f32,
+    gp: *const f32,
+    ky: usize,
+    sums: &mut [[[f32; GW]; 9]; CO],
+) {
+    use std::arch::x86_64::{
+        _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
+    };
+    const { assert!(GW.is_multiple_of(8 * NH)) };
+    for h0 in (0..GW).step_by(8 * NH) {
+        let mut acc = [[[_mm256_setzero_ps(); NH]; 3]; CO];
+        for y in 0..H {
+            for x0 in (h0..W).step_by(GW) {
+                for hh in 0..NH {
+                    let x = x0 + 8 * hh;
+                    // SAFETY: (y + ky, x .. x + 10) with x + 8 <= W lies inside the padded
+                    // plane (H + 2 rows of PW = W + 2), and pixel (y, x .. + 8) of channel
+                    // j < CO inside g: the caller's contract.
+                    unsafe {
+                        let r = plane.add((y + ky) * PW + x);
+                        let seg = [
+                            _mm256_loadu_ps(r),
+                            _mm256_loadu_ps(r.add(1)),
+                            _mm256_loadu_ps(r.add(2)),
+                        ];
+                        for (j, a) in acc.iter_mut().enumerate() {
+                            let gv = _mm256_loadu_ps(gp.add(j * PLANE + at(y, x)));
+                            for kx in 0..3 {
+                                a[kx][hh] = _mm256_fmadd_ps(gv, seg[kx], a[kx][hh]);
                             }
                         }
                     }
                 }
-                for (sj, aj) in sums.iter_mut().zip(acc) {
-                    for (kx, ak) in aj.into_iter().enumerate() {
-                        for (hh, a) in ak.into_iter().enumerate() {
-                            let h = h0 + 8 * hh;
-                            // SAFETY: h + 8 <= GW.
-                            unsafe { _mm256_storeu_ps(sj[ky * 3 + kx][h..h + 8].as_mut_ptr(), a) };
-                        }
-                    }
+            }
+        }
+        for (sj, aj) in sums.iter_mut().zip(acc) {
+            for (kx, ak) in aj.into_iter().enumerate() {
+                for (hh, a) in ak.into_iter().enumerate() {
+                    let h = h0 + 8 * hh;
+                    // SAFETY: h + 8 <= GW.
+                    unsafe { _mm256_storeu_ps(sj[ky * 3 + kx][h..h + 8].as_mut_ptr(), a) };
                 }
             }
         }
-        for (j, taps) in sums.iter().enumerate() {
-            for (k, sk) in taps.iter().enumerate() {
-                dw[((co0 + j) * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
-            }
+    }
+}
+
+/// `dw[co0 + j, ci, tap] += Σ_lanes sums[j][tap]`, the GW lanes in order.
+fn add_tap_sums<const CO: usize>(
+    sums: &[[[f32; GW]; 9]; CO],
+    c_in: usize,
+    ci: usize,
+    co0: usize,
+    dw: &mut [f32],
+) {
+    for (j, taps) in sums.iter().enumerate() {
+        for (k, sk) in taps.iter().enumerate() {
+            dw[((co0 + j) * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
         }
     }
-    CO
 }
 
 /// Output channels `co0`, `co0 + 1` of [`weight_grad`] with AVX2, the sums of
 /// [`wgrad_rows_avx2`] in the same order: tap rows 0 and 1 in one pass at 8 lanes (12 sums,
 /// each g vector loaded once for both rows and each row segment once for both channels: 8 loads
-/// per 12 FMAs), then row 2 at 16 lanes (12 sums, 10 loads per 12 FMAs); returns 2. 7-8%
-/// faster than three one-row passes (`examples/conv_layers`, interleaved runs).
+/// per 12 FMAs), then row 2 by [`wgrad_row_avx2`] at 16 lanes (12 sums, 10 loads per 12 FMAs);
+/// returns 2. 7-8% faster than three one-row passes (`examples/conv_layers`, interleaved runs).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::needless_range_loop)] // j, r and kx name channels, tap rows and taps
@@ -519,26 +547,22 @@ unsafe fn wgrad_pair_avx2(
     dw: &mut [f32],
 ) -> usize {
     use std::arch::x86_64::{
-        __m256, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
+        _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
     };
     assert!(inp.len() >= c_in * PLANE && g.len() >= (co0 + 2) * PLANE);
     assert!(dw.len() >= (co0 + 2) * c_in * 9);
     let g0 = g[co0 * PLANE..].as_ptr();
     let g1 = g[(co0 + 1) * PLANE..].as_ptr();
-    let store = |sums: &mut [[[f32; GW]; 9]; 2], j: usize, tap: usize, h: usize, a: __m256| {
-        // SAFETY: h + 8 <= GW.
-        unsafe { _mm256_storeu_ps(sums[j][tap][h..h + 8].as_mut_ptr(), a) }
-    };
     for ci in 0..c_in {
         let plane = inp[ci * PLANE..].as_ptr();
         let mut sums = [[[0.0f32; GW]; 9]; 2];
-        // SAFETY (both passes): rows y + ky <= H + 1 and columns x .. x + 10 with x + 8 <= W lie
-        // inside the padded plane (H + 2 rows of PW = W + 2), and pixels (y, x .. x + 8) inside
-        // channels co0 and co0 + 1 of g: the asserts above bound both.
         for h in (0..GW).step_by(8) {
             let mut acc = [[[_mm256_setzero_ps(); 3]; 2]; 2];
             for y in 0..H {
                 for x in (h..W).step_by(GW) {
+                    // SAFETY: rows y + r <= H and columns x .. x + 10 with x + 8 <= W lie
+                    // inside the padded plane (H + 2 rows of PW = W + 2), and pixels
+                    // (y, x .. x + 8) inside channels co0 and co0 + 1 of g: the asserts.
                     unsafe {
                         let gv = [
                             _mm256_loadu_ps(g0.add(at(y, x))),
@@ -559,45 +583,20 @@ unsafe fn wgrad_pair_avx2(
             for j in 0..2 {
                 for r in 0..2 {
                     for kx in 0..3 {
-                        store(&mut sums, j, r * 3 + kx, h, acc[j][r][kx]);
+                        // SAFETY: h + 8 <= GW.
+                        unsafe {
+                            _mm256_storeu_ps(
+                                sums[j][r * 3 + kx][h..h + 8].as_mut_ptr(),
+                                acc[j][r][kx],
+                            )
+                        };
                     }
                 }
             }
         }
-        let mut acc = [[[_mm256_setzero_ps(); 2]; 3]; 2];
-        for y in 0..H {
-            for x0 in (0..W).step_by(GW) {
-                for hh in 0..2 {
-                    let x = x0 + 8 * hh;
-                    unsafe {
-                        let row = plane.add((y + 2) * PW + x);
-                        let seg = [
-                            _mm256_loadu_ps(row),
-                            _mm256_loadu_ps(row.add(1)),
-                            _mm256_loadu_ps(row.add(2)),
-                        ];
-                        for (j, gp) in [g0, g1].into_iter().enumerate() {
-                            let gv = _mm256_loadu_ps(gp.add(at(y, x)));
-                            for kx in 0..3 {
-                                acc[j][kx][hh] = _mm256_fmadd_ps(gv, seg[kx], acc[j][kx][hh]);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        for j in 0..2 {
-            for kx in 0..3 {
-                for hh in 0..2 {
-                    store(&mut sums, j, 6 + kx, 8 * hh, acc[j][kx][hh]);
-                }
-            }
-        }
-        for (j, taps) in sums.iter().enumerate() {
-            for (k, sk) in taps.iter().enumerate() {
-                dw[((co0 + j) * c_in + ci) * 9 + k] += sk.iter().sum::<f32>();
-            }
-        }
+        // SAFETY: as above (g1 is g0 + PLANE).
+        unsafe { wgrad_row_avx2::<2, 2>(plane, g0, 2, &mut sums) };
+        add_tap_sums(&sums, c_in, ci, co0, dw);
     }
     2
 }
