@@ -9,7 +9,35 @@ t0=$SECONDS
 cargo test --release --no-run "$@"
 echo "scripts/test.sh: the tests built in $((SECONDS - t0)) s"
 t1=$SECONDS
-cargo test --release "$@"
+if [ $# -gt 0 ]; then
+  cargo test --release "$@"
+else
+  # The same suites as `cargo test --release`, with tests/gpu.rs beside the others rather than
+  # after them. On a clean target/ its burn-wgpu tests spend most of their time in burn's
+  # autotune on lavapipe, LLVM compiling candidate kernels on one thread, while the other core
+  # is idle (docs/RESULTS.md, "Session 16"); the other suites fill that core.
+  gpu_log=$(mktemp)
+  cargo test --release --test gpu >"$gpu_log" 2>&1 &
+  gpu_pid=$!
+  trap 'kill $gpu_pid 2>/dev/null || true' EXIT
+  others=()
+  for t in tests/*.rs; do
+    name=$(basename "$t" .rs)
+    [ "$name" = gpu ] || others+=(--test "$name")
+  done
+  cargo test --release --lib --bins "${others[@]}"
+  cargo test --release --doc
+  echo "scripts/test.sh: every suite but tests/gpu.rs ran in $((SECONDS - t1)) s; waiting for tests/gpu.rs"
+  gpu_rc=0
+  wait $gpu_pid || gpu_rc=$?
+  trap - EXIT
+  cat "$gpu_log"
+  rm -f "$gpu_log"
+  if [ $gpu_rc -ne 0 ]; then
+    echo "scripts/test.sh: tests/gpu.rs failed (exit $gpu_rc)" >&2
+    exit $gpu_rc
+  fi
+fi
 echo "scripts/test.sh: the Rust tests ran in $((SECONDS - t1)) s"
 cargo build --release
 python/test.sh
