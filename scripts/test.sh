@@ -9,13 +9,26 @@ t0=$SECONDS
 cargo test --release --no-run "$@"
 echo "scripts/test.sh: the tests built in $((SECONDS - t0)) s"
 t1=$SECONDS
+# burn's autotune choices for lavapipe. With an empty cubecl store, a clean target/ tunes every
+# kernel shape of tests/gpu.rs's burn-wgpu learner on lavapipe: 30+ minutes of LLVM compiling
+# and timing candidates (docs/RESULTS.md, "Session 16"). The tests therefore use their own store,
+# `target/environment/lagrasp-tests.db`, seeded once from tests/fixtures/lavapipe-autotune.db
+# (the store tests/gpu.rs left on this project's machine). cubecl keys its choices by device
+# slot, not by adapter, so the seed stays out of the default store that `train`, `bench` and
+# `reproduce` use on a real GPU. `.ci/run` exports the same name for its GPU commands.
+export CUBECL_ENVIRONMENT="${CUBECL_ENVIRONMENT:-lagrasp-tests}"
+if [ "$CUBECL_ENVIRONMENT" = lagrasp-tests ] && [ ! -e target/environment/lagrasp-tests.db ]; then
+  mkdir -p target/environment
+  cp tests/fixtures/lavapipe-autotune.db target/environment/lagrasp-tests.db
+  echo "scripts/test.sh: seeded target/environment/lagrasp-tests.db (burn's autotune choices for lavapipe)"
+fi
 if [ $# -gt 0 ]; then
   cargo test --release "$@"
 else
   # The same suites as `cargo test --release`, with tests/gpu.rs beside the others rather than
-  # after them. On a clean target/ its burn-wgpu tests spend most of their time in burn's
-  # autotune on lavapipe, LLVM compiling candidate kernels on one thread, while the other core
-  # is idle (docs/RESULTS.md, "Session 16"); the other suites fill that core.
+  # after them: on lavapipe its burn-wgpu tests spend most of their time in LLVM compiling
+  # kernels on one thread, one test at a time (docs/RESULTS.md, "Session 16"), and the other
+  # suites fill the other core.
   gpu_log=$(mktemp)
   cargo test --release --test gpu >"$gpu_log" 2>&1 &
   gpu_pid=$!
