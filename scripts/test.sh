@@ -17,10 +17,11 @@ t1=$SECONDS
 # slot, not by adapter, so the seed stays out of the default store that `train`, `bench` and
 # `reproduce` use on a real GPU. `.ci/run` exports the same name for its GPU commands.
 export CUBECL_ENVIRONMENT="${CUBECL_ENVIRONMENT:-lagrasp-tests}"
-if [ "$CUBECL_ENVIRONMENT" = lagrasp-tests ] && [ ! -e target/environment/lagrasp-tests.db ]; then
-  mkdir -p target/environment
-  cp tests/fixtures/lavapipe-autotune.db target/environment/lagrasp-tests.db
-  echo "scripts/test.sh: seeded target/environment/lagrasp-tests.db (burn's autotune choices for lavapipe)"
+store="target/environment/$CUBECL_ENVIRONMENT.db"
+if [ "$CUBECL_ENVIRONMENT" = lagrasp-tests ] && [ ! -e "$store" ]; then
+  mkdir -p "$(dirname "$store")"
+  cp tests/fixtures/lavapipe-autotune.db "$store"
+  echo "scripts/test.sh: seeded $store (burn's autotune choices for lavapipe)"
 fi
 if [ $# -gt 0 ]; then
   cargo test --release "$@"

@@ -15,13 +15,16 @@ use lagrasp::scene::SceneSpec;
 use lagrasp::sim::VecEnv;
 
 /// The minibatch of every burn-wgpu learner in these tests and in `.ci/run`'s GPU run (which
-/// also has 2 environments, as these do): one set of kernel shapes for burn's autotune to tune.
+/// also has 2 environments, as these do): one set of kernel shapes, the set that
+/// `tests/fixtures/lavapipe-autotune.db` holds burn's autotune choices for. cubecl's keys round
+/// the batch up to a power of 2, and each new set costs over 30 minutes of tuning on lavapipe
+/// (docs/RESULTS.md, "Session 16").
 const GPU_LEARNER_BATCH: usize = 8;
 
-/// Held by every test here that runs a burn-wgpu learner, so they run one after another: the
-/// first tunes burn's kernels for [`GPU_LEARNER_BATCH`] and the others find them tuned, where two
-/// at once would tune the same shapes twice over on lavapipe (the tuning is mostly LLVM
-/// compiling candidates, on the calling thread).
+/// Held by every test here that runs a burn-wgpu learner, so they run one after another. Where
+/// the store lacks a shape (a new burn or cubecl, before the seed is regenerated), the first
+/// test tunes it and the others find it, where two at once would tune it twice over (on
+/// lavapipe the tuning is LLVM compiling candidates, on the calling thread).
 fn burn_learner_lock() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
@@ -320,10 +323,6 @@ fn gpu_learner_equals_the_cpu_learner() {
     };
     let _one_at_a_time = burn_learner_lock();
     let backend = lagrasp::agent::learner::LearnerBackend::Burn(ctx.burn_device().unwrap());
-    // Batch 8, as every burn-wgpu learner in this file and in `.ci/run`'s GPU run: burn tunes
-    // each kernel shape on first use (cubecl's autotune, kept in `target/environment/`), and on
-    // lavapipe with an empty store that costs minutes per batch size, mostly LLVM compiling the
-    // candidates. One batch size means one tuning pass (docs/RESULTS.md, "Session 16").
     let p = common::learner_parity(backend, GPU_LEARNER_BATCH, 2);
     eprintln!("cpu vs burn-wgpu ({}): {p:?}", ctx.info.name);
     p.assert_agrees();
@@ -408,7 +407,7 @@ fn a_short_gpu_run_checkpoints_resumes_and_its_policy_loads_on_both_devices() {
     // The policy: on the GPU learner and on the CPU learner, the same networks.
     let on_gpu = lagrasp::run_dir::load_policy(&dir, &dev).unwrap();
     let on_cpu = lagrasp::run_dir::load_policy(&dir, &ComputeDevice::Cpu).unwrap();
-    let phi = vec![[0.5f32; 16]; 2]; // the 2 environments' batch: shapes already tuned
+    let phi = vec![[0.5f32; 16]; 2]; // the 2 environments' batch, as `eval` runs it
     let (a, b) = (
         on_gpu.act_mean(&phi).unwrap(),
         on_cpu.act_mean(&phi).unwrap(),
@@ -607,7 +606,6 @@ fn gpu_reproduce_jobs_share_the_device_and_the_cores() {
     };
     preset.base.envs = 2;
     preset.base.eval_every = 0;
-    // The batch the other burn-wgpu tests tune (see `gpu_learner_equals_the_cpu_learner`).
     preset.base.batch = GPU_LEARNER_BATCH;
     let scene = SceneSpec::embedded(&preset.scene).unwrap();
     let dev = ComputeDevice::Gpu(ctx);
