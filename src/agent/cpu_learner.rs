@@ -7,11 +7,13 @@
 //! - the convolutions are [`super::conv`]'s row kernels, compiled for the CPU's [`Simd`] level;
 //! - each sample runs its whole forward and backward pass at once, in one reused scratch, so its
 //!   ~0.9 MB of activations stay in the core's L2 cache; what reads a 512 KiB dense weight runs
-//!   once per group of [`GROUP`] samples instead: the target pass's dense layer (f′ on s′ for
-//!   the TD targets, [`enc_dense_many`]) and both dense layers' ∂W ([`dense_weight_grads`]),
-//!   each element summed in the per-sample order, so the bits are those of a per-sample loop;
+//!   once per group of [`GROUP`] samples instead (the target pass's dense layer: f′ on s′ for
+//!   the TD targets, [`enc_dense_many`]) or once per minibatch (both dense layers' ∂W,
+//!   [`dense_weight_grads`]), each element summed in the per-sample order, so the bits are
+//!   those of a per-sample loop;
 //! - samples are split into fixed groups of [`GROUP`], each accumulating its own gradients, summed
-//!   in group order: the result does not depend on the number of threads.
+//!   in group order; the dense ∂W, Adam and the Polyak update are split over threads element by
+//!   element: the result does not depend on the number of threads.
 //!
 //! Parameters are one flat `Vec<f32>` per network, tensor after tensor in burn's visit order and
 //! layout ([`NET_SIZES`], [`ACTOR_SIZES`]): conv weights `[c_out, c_in, 3, 3]`, dense weights
@@ -34,6 +36,13 @@ const HW: usize = H * W;
 const BOT: usize = 4;
 /// Samples per gradient group (fixed, so sums do not depend on the thread count).
 pub const GROUP: usize = 8;
+/// The parameters of f, g and V but the two dense weights: what each gradient group sums
+/// itself ([`dense_weight_grads`] writes the dense ∂W for the whole minibatch).
+const NOT_DENSE_W: [Range<usize>; 3] = [
+    0..NET_OFF[t::EFW],
+    NET_OFF[t::EFW + 1]..NET_OFF[t::DFW],
+    NET_OFF[t::DFW + 1]..NET_OFF[22],
+];
 /// Frames per parallel task of a forward-only pass.
 const ENCODE_CHUNK: usize = 4;
 
@@ -218,14 +227,29 @@ impl Adam {
             let r = off[i]..off[i + 1];
             let (p, g) = (&mut p[r.clone()], &g[r.start - base..r.end - base]);
             let (m, v) = (&mut self.m[r.clone()], &mut self.v[r]);
-            for k in 0..p.len() {
-                m[k] = m[k] * BETA1 + g[k] * (1.0 - BETA1);
-                v[k] = v[k] * BETA2 + g[k] * g[k] * (1.0 - BETA2);
-                p[k] -= lr * (m[k] * factor / (v[k].sqrt() + e));
+            let step = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
+                for k in 0..p.len() {
+                    m[k] = m[k] * BETA1 + g[k] * (1.0 - BETA1);
+                    v[k] = v[k] * BETA2 + g[k] * g[k] * (1.0 - BETA2);
+                    p[k] -= lr * (m[k] * factor / (v[k].sqrt() + e));
+                }
+            };
+            if p.len() <= PAR_CHUNK {
+                step(p, g, m, v);
+            } else {
+                // Element by element, so the split over threads changes no bit.
+                p.par_chunks_mut(PAR_CHUNK)
+                    .zip(g.par_chunks(PAR_CHUNK))
+                    .zip(m.par_chunks_mut(PAR_CHUNK))
+                    .zip(v.par_chunks_mut(PAR_CHUNK))
+                    .for_each(|(((p, g), m), v)| step(p, g, m, v));
             }
         }
     }
 }
+
+/// Elements per parallel task of the element-wise parameter updates (Adam, Polyak).
+const PAR_CHUNK: usize = 1 << 14;
 
 /// Everything the CPU learner knows (checkpoints).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -267,18 +291,20 @@ struct Work {
     vh: [f32; HEAD_HIDDEN],
     ga: Vec<f32>,
     gb: Vec<f32>,
-    /// What the group's samples keep for the once-per-group dense work, at their index in the
-    /// group: the dense layers' outer-product factors ([`dense_weight_grads`]) and the target
-    /// pass's h3′.
+    /// What the group's samples keep for the dense work done once per group or minibatch, at
+    /// their index in the group: the dense layers' outer-product factors
+    /// ([`dense_weight_grads`]) and the target pass's h3′.
     kept: DenseKept,
 }
 
 /// Per sample of a group: φ and ∂(d0's pre-activation) for the decoder dense layer's
 /// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k;
 /// and h3′ of the target pass.
-/// Stored unpadded (`(c·H + y)·W + x`); the products are summed once per group, sample by sample,
-/// so each ∂W element sees the same multiply-adds in the same order as a per-sample update while
-/// the two 512 KiB ∂W tensors are read and written once per group instead of once per sample.
+/// g and h3 are stored [`blocked`] (the group's samples side by side per block of elements),
+/// h3′ unpadded (`(c·H + y)·W + x`), sample after sample. [`dense_weight_grads`] sums the
+/// products once per minibatch, each ∂W element seeing the multiply-adds of a per-sample update
+/// in the same order, while the two 512 KiB ∂W tensors are written once per update instead of
+/// read and written once per sample.
 struct DenseKept {
     phi: [[f32; LATENT]; GROUP],
     g_dec: Vec<f32>,
@@ -297,6 +323,35 @@ impl DenseKept {
             h3: vec![0.0; GROUP * BOT * HW],
             gphi: [[0.0; LATENT]; GROUP],
             h3_next: vec![0.0; GROUP * BOT * HW],
+        }
+    }
+}
+
+/// Columns of the decoder's ∂W per block of [`dec_dense_weight_tile`]: how `DenseKept::g_dec`
+/// is blocked.
+const DEC_JB: usize = 16;
+/// Rows of the encoder's ∂W per block of [`enc_dense_weight_tile`]: how `DenseKept::h3` is
+/// blocked.
+const ENC_IB: usize = 8;
+
+/// Where element `i` (unpadded, `(c·H + y)·W + x`) of the group's sample `s` starts in a
+/// [`keep_blocked`] buffer: blocks of B elements, the group's samples one after another within a
+/// block, so that a pass over the group reads one contiguous stream.
+#[inline(always)]
+fn blocked<const B: usize>(i: usize, s: usize) -> usize {
+    ((i / B) * GROUP + s) * B + i % B
+}
+
+/// Copies 4 padded planes into sample `slot`'s elements of a [`blocked`] buffer.
+fn keep_blocked<const B: usize>(src: &[f32], dst: &mut [f32], slot: usize) {
+    const { assert!(W.is_multiple_of(B)) };
+    for c in 0..BOT {
+        for y in 0..H {
+            let row = &src[c * PLANE + at(y, 0)..][..W];
+            for (x0, seg) in row.chunks_exact(B).enumerate() {
+                let i = (c * H + y) * W + x0 * B;
+                dst[blocked::<B>(i, slot)..][..B].copy_from_slice(seg);
+            }
         }
     }
 }
@@ -649,46 +704,155 @@ fn enc_dense_back_impl<const FMA: bool>(
     }
 }
 
-per_level! {
-    /// ∂W of both dense layers for a group's first `m` kept samples, written: the decoder's
-    /// ∂W[k, j] = Σ_s φ_k·g_j (`[16, 8192]`) and the encoder's ∂W[i, k] = Σ_s h3_i·∂φ_k
-    /// (`[8192, 16]`), each element summed from 0 in sample order in registers (what adding
-    /// sample by sample to a zeroed tensor gives, bit for bit, without zeroing 1 MiB first).
-    fn dense_weight_grads(kept: &DenseKept, m: usize, dec_dw: &mut [f32], enc_dw: &mut [f32]) => dense_weight_grads_impl
-}
+/// Columns of the decoder's dense ∂W per parallel task of [`dense_weight_grads`] (a tile's
+/// factors of 64 samples, 64 KiB, stay in L2 while its 16 rows are summed).
+const DEC_TILE: usize = 256;
+/// Rows of the encoder's dense ∂W per parallel task.
+const ENC_TILE: usize = 512;
 
-#[inline(always)]
-fn dense_weight_grads_impl<const FMA: bool>(
-    kept: &DenseKept,
-    m: usize,
+/// ∂W of both dense layers for the whole minibatch, written into the summed gradient: the
+/// decoder's ∂W[k, j] = Σ_s φ_k·g_j (`[16, 8192]`) and the encoder's ∂W[i, k] = Σ_s h3_i·∂φ_k
+/// (`[8192, 16]`). Each element is summed from 0 over a group's samples in order, in registers,
+/// and the groups' sums are added in group order: the bits of summing per-group tensors, as the
+/// other parameters are, without writing 8 tensors of 1 MiB and reading them back. Parallel over
+/// tiles of elements, so the result does not depend on the thread count. `kept[g]` holds group
+/// g's `counts[g]` samples.
+fn dense_weight_grads(
+    simd: Simd,
+    kept: &[&DenseKept],
+    counts: &[usize],
     dec_dw: &mut [f32],
     enc_dw: &mut [f32],
 ) {
-    for j0 in (0..BOT * HW).step_by(W) {
-        for k in 0..LATENT {
-            let dr: &mut [f32; W] = (&mut dec_dw[k * BOT * HW + j0..][..W]).try_into().unwrap();
-            let mut acc = [0.0f32; W];
-            for s in 0..m {
-                let p = kept.phi[s][k];
-                let gs: &[f32; W] = kept.g_dec[s * BOT * HW + j0..][..W].try_into().unwrap();
-                for x in 0..W {
-                    acc[x] = madd::<FMA>(p, gs[x], acc[x]);
+    // The decoder's ∂W tile by tile of DEC_TILE columns, each tile's 16 row segments at once.
+    let mut rows: Vec<std::slice::ChunksMut<f32>> = dec_dw
+        .chunks_mut(BOT * HW)
+        .map(|r| r.chunks_mut(DEC_TILE))
+        .collect();
+    let tiles: Vec<Vec<&mut [f32]>> = (0..BOT * HW / DEC_TILE)
+        .map(|_| rows.iter_mut().filter_map(|r| r.next()).collect())
+        .collect();
+    tiles
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(ti, mut segs)| {
+            dec_dense_weight_tile(simd, kept, counts, ti * DEC_TILE, &mut segs);
+        });
+    enc_dw
+        .par_chunks_mut(ENC_TILE * LATENT)
+        .enumerate()
+        .for_each(|(ti, out)| enc_dense_weight_tile(simd, kept, counts, ti * ENC_TILE, out));
+}
+
+per_level! {
+    /// Columns `j0 .. j0 + DEC_TILE` of the decoder's dense ∂W ([`dense_weight_grads`]); `segs[k]`
+    /// is row k's segment.
+    fn dec_dense_weight_tile(
+        kept: &[&DenseKept],
+        counts: &[usize],
+        j0: usize,
+        segs: &mut [&mut [f32]],
+    ) => dec_dense_weight_tile_impl
+}
+
+#[inline(always)]
+fn dec_dense_weight_tile_impl<const FMA: bool>(
+    kept: &[&DenseKept],
+    counts: &[usize],
+    j0: usize,
+    segs: &mut [&mut [f32]],
+) {
+    // Blocks of 4 rows × DEC_JB columns (8 sums in registers), each g segment loaded once for
+    // the 4.
+    const KB: usize = 4;
+    const JB: usize = DEC_JB;
+    for jb in (0..DEC_TILE).step_by(JB) {
+        let j = j0 + jb;
+        for k0 in (0..LATENT).step_by(KB) {
+            let mut total = [[0.0f32; JB]; KB];
+            for (gi, (kg, &m)) in kept.iter().zip(counts).enumerate() {
+                let mut acc = [[0.0f32; JB]; KB];
+                for s in 0..m {
+                    let gs: &[f32; JB] = kg.g_dec[blocked::<JB>(j, s)..][..JB].try_into().unwrap();
+                    let p: &[f32; KB] = kg.phi[s][k0..k0 + KB].try_into().unwrap();
+                    for kk in 0..KB {
+                        for x in 0..JB {
+                            acc[kk][x] = madd::<FMA>(p[kk], gs[x], acc[kk][x]);
+                        }
+                    }
                 }
+                add_group_sums(gi, &mut total, &acc);
             }
-            *dr = acc;
+            for (kk, t) in total.iter().enumerate() {
+                segs[k0 + kk][jb..jb + JB].copy_from_slice(t);
+            }
         }
     }
-    for i in 0..BOT * HW {
-        let dr: &mut [f32; LATENT] = (&mut enc_dw[i * LATENT..][..LATENT]).try_into().unwrap();
-        let mut acc = [0.0f32; LATENT];
-        for s in 0..m {
-            let h = kept.h3[s * BOT * HW + i];
-            let gp = &kept.gphi[s];
-            for k in 0..LATENT {
-                acc[k] = madd::<FMA>(h, gp[k], acc[k]);
+}
+
+/// `total = acc` for the first group, `total += acc` after it: the per-group tensors' sum in
+/// group order.
+#[inline(always)]
+fn add_group_sums<const A: usize, const B: usize>(
+    gi: usize,
+    total: &mut [[f32; B]; A],
+    acc: &[[f32; B]; A],
+) {
+    if gi == 0 {
+        *total = *acc;
+    } else {
+        for (t, a) in total.iter_mut().zip(acc) {
+            for x in 0..B {
+                t[x] += a[x];
             }
         }
-        *dr = acc;
+    }
+}
+
+per_level! {
+    /// Rows `i0 .. i0 + out.len() / 16` of the encoder's dense ∂W ([`dense_weight_grads`]).
+    fn enc_dense_weight_tile(
+        kept: &[&DenseKept],
+        counts: &[usize],
+        i0: usize,
+        out: &mut [f32],
+    ) => enc_dense_weight_tile_impl
+}
+
+#[inline(always)]
+fn enc_dense_weight_tile_impl<const FMA: bool>(
+    kept: &[&DenseKept],
+    counts: &[usize],
+    i0: usize,
+    out: &mut [f32],
+) {
+    // Blocks of 8 rows × 8 columns, summed as [column][row] (8 sums in registers, each h3
+    // segment loaded once for the 8 columns), written transposed.
+    const IB: usize = ENC_IB;
+    const KB: usize = 8;
+    for ib in (0..out.len() / LATENT).step_by(IB) {
+        let i = i0 + ib;
+        for k0 in (0..LATENT).step_by(KB) {
+            let mut total = [[0.0f32; IB]; KB];
+            for (gi, (kg, &m)) in kept.iter().zip(counts).enumerate() {
+                let mut acc = [[0.0f32; IB]; KB];
+                for s in 0..m {
+                    let h: &[f32; IB] = kg.h3[blocked::<IB>(i, s)..][..IB].try_into().unwrap();
+                    let gp: &[f32; KB] = kg.gphi[s][k0..k0 + KB].try_into().unwrap();
+                    for kk in 0..KB {
+                        for l in 0..IB {
+                            acc[kk][l] = madd::<FMA>(h[l], gp[kk], acc[kk][l]);
+                        }
+                    }
+                }
+                add_group_sums(gi, &mut total, &acc);
+            }
+            for (kk, t) in total.iter().enumerate() {
+                for (l, &v) in t.iter().enumerate() {
+                    out[(ib + l) * LATENT + k0 + kk] = v;
+                }
+            }
+        }
     }
 }
 
@@ -816,7 +980,7 @@ fn pixel_sample(
     conv_backward(simd, D1, &prep.d1t, &wk.d0, &wk.gb, g, Some(&mut wk.ga));
     let mut gphi = [0.0f32; LATENT];
     wk.kept.phi[slot] = wk.e.phi;
-    unpad_planes(&wk.ga, &mut wk.kept.g_dec[slot * BOT * HW..][..BOT * HW]);
+    keep_blocked::<DEC_JB>(&wk.ga, &mut wk.kept.g_dec, slot);
     let (_, db) = grad_of(g, t::DFW);
     dec_dense_back(simd, w(t::DFW), &wk.ga, db, &mut gphi);
 
@@ -832,7 +996,7 @@ fn pixel_sample(
         }
     }
     wk.kept.gphi[slot] = gphi;
-    unpad_planes(&wk.e.h3, &mut wk.kept.h3[slot * BOT * HW..][..BOT * HW]);
+    keep_blocked::<ENC_IB>(&wk.e.h3, &mut wk.kept.h3, slot);
     let (_, db) = grad_of(g, t::EFW);
     enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, db, &mut wk.gb);
     conv_backward(simd, E3, &prep.e3t, &wk.e.h2, &wk.gb, g, Some(&mut wk.ga));
@@ -990,10 +1154,10 @@ impl CpuLearner {
             .enumerate()
             .map(|(gi, (wk, g))| {
                 // Zero the group's sums but the two dense ∂W, which `dense_weight_grads` writes
-                // (not adds to) once the group's samples are kept.
-                g[..NET_OFF[t::EFW]].fill(0.0);
-                g[NET_OFF[t::EFW + 1]..NET_OFF[t::DFW]].fill(0.0);
-                g[NET_OFF[t::DFW + 1]..].fill(0.0);
+                // for the whole minibatch from the kept factors.
+                for r in NOT_DENSE_W {
+                    g[r].fill(0.0);
+                }
                 let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
                 let mut deltas = Vec::with_capacity(rows.len());
                 let mut sq = 0.0f32;
@@ -1016,12 +1180,6 @@ impl CpuLearner {
                     deltas.push(d);
                     sq += sq_s;
                 }
-                // The dense layers' ∂W, deferred to here (DenseKept); the two tensors are apart
-                // in `g` (decoder's after the encoder's).
-                let (lo, hi) = g.split_at_mut(NET_OFF[t::DFW]);
-                let enc_dw = &mut lo[NET_OFF[t::EFW]..NET_OFF[t::EFW + 1]];
-                let dec_dw = &mut hi[..NET_OFF[t::DFW + 1] - NET_OFF[t::DFW]];
-                dense_weight_grads(simd, &wk.kept, deltas.len(), dec_dw, enc_dw);
                 (deltas, sq)
             })
             .collect();
@@ -1035,12 +1193,24 @@ impl CpuLearner {
         let critic_loss = weighted_mse(&td_error, b.weight);
         finite(rec_loss, "reconstruction loss")?;
         finite(critic_loss, "critic loss")?;
-        // Σ over groups, in group order.
+        // Σ over groups, in group order: the dense layers' ∂W from the kept factors (the two
+        // tensors are apart in the gradient, the decoder's after the encoder's), the rest from
+        // the groups' sums.
         let (first, rest) = self.group_grads[..groups].split_at_mut(1);
         let total = &mut first[0];
+        {
+            let kept: Vec<&DenseKept> = self.works[..groups].iter().map(|w| &w.kept).collect();
+            let counts: Vec<usize> = (0..groups).map(|g| (n - g * GROUP).min(GROUP)).collect();
+            let (lo, hi) = total.split_at_mut(NET_OFF[t::DFW]);
+            let enc_dw = &mut lo[NET_OFF[t::EFW]..NET_OFF[t::EFW + 1]];
+            let dec_dw = &mut hi[..NET_OFF[t::DFW + 1] - NET_OFF[t::DFW]];
+            dense_weight_grads(simd, &kept, &counts, dec_dw, enc_dw);
+        }
         for g in rest.iter() {
-            for (a, b) in total.iter_mut().zip(g) {
-                *a += b;
+            for r in NOT_DENSE_W {
+                for (a, b) in total[r.clone()].iter_mut().zip(&g[r]) {
+                    *a += b;
+                }
             }
         }
         self.net_adam.step(
@@ -1139,9 +1309,15 @@ impl CpuLearner {
     /// only f′ and V′ are ever read).
     pub fn update_target(&mut self) {
         let tau = self.cfg.tau;
-        for (t, o) in self.nets.target.iter_mut().zip(&self.nets.net) {
-            *t = *t * (1.0 - tau) + *o * tau;
-        }
+        self.nets
+            .target
+            .par_chunks_mut(PAR_CHUNK)
+            .zip(self.nets.net.par_chunks(PAR_CHUNK))
+            .for_each(|(t, o)| {
+                for (t, o) in t.iter_mut().zip(o) {
+                    *t = *t * (1.0 - tau) + *o * tau;
+                }
+            });
     }
 }
 
