@@ -220,6 +220,10 @@ pub fn forward(
         let n = (c_out - co).min(4);
         match n {
             4 => fwd4(simd, inp, c_in, w, bias, co, out, store),
+            // With AVX2, 3 channels run as the 4-channel block with a fourth of zeros, neither
+            // stored nor read: 4/3 of the work at 1.6-2x the speed of a 3-channel block (d4,
+            // `examples/conv_layers`). The three channels' sums are those of any block.
+            3 if simd == Simd::Avx2 => fwd3_as_4(simd, inp, c_in, w, bias, co, out, store),
             3 => fwd3(simd, inp, c_in, w, bias, co, out, store),
             2 => fwd2(simd, inp, c_in, w, bias, co, out, store),
             _ => fwd1(simd, inp, c_in, w, bias, co, out, store),
@@ -232,7 +236,7 @@ pub fn forward(
 /// [`XW_WIDE`] pixels with AVX-512 (16 lanes), of [`XW`] otherwise (and for 3 channels, where 12
 /// sums at XW_WIDE ran at a third of the speed).
 macro_rules! fwd_blocks {
-    ($($name:ident, $imp:ident, $co:literal, $wide:expr;)*) => {$(
+    ($($name:ident, $imp:ident, $co:literal, $live:literal, $wide:expr;)*) => {$(
         #[inline(always)]
         #[allow(clippy::too_many_arguments)]
         fn $imp<const FMA: bool, const LANES: usize>(
@@ -245,11 +249,11 @@ macro_rules! fwd_blocks {
             store: Store,
         ) {
             if LANES == 16 && $wide {
-                fwd_block::<$co, XW_WIDE, { XW_WIDE + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
+                fwd_block::<$co, $live, XW_WIDE, { XW_WIDE + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
             } else if LANES == 8 && $co == 4 {
-                fwd_block::<$co, XW_AVX2, { XW_AVX2 + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
+                fwd_block::<$co, $live, XW_AVX2, { XW_AVX2 + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
             } else {
-                fwd_block::<$co, XW, { XW + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
+                fwd_block::<$co, $live, XW, { XW + 2 }, FMA>(inp, c_in, w, bias, co0, out, store)
             }
         }
         per_level! {
@@ -267,16 +271,24 @@ macro_rules! fwd_blocks {
 }
 
 fwd_blocks! {
-    fwd4, fwd4_impl, 4, true;
-    fwd3, fwd3_impl, 3, false;
-    fwd2, fwd2_impl, 2, true;
-    fwd1, fwd1_impl, 1, true;
+    fwd4, fwd4_impl, 4, 4, true;
+    fwd3_as_4, fwd3_as_4_impl, 4, 3, true;
+    fwd3, fwd3_impl, 3, 3, false;
+    fwd2, fwd2_impl, 2, 2, true;
+    fwd1, fwd1_impl, 1, 1, true;
 }
 
-/// Output channels `co0..co0 + CO` of [`forward`], `XW` pixels of a row at a time. `XW2` is
+/// Output channels `co0..co0 + LIVE` of [`forward`], `XW` pixels of a row at a time, in a block
+/// of `CO >= LIVE` channels (those past LIVE have zero weights and are not stored). `XW2` is
 /// `XW + 2` (a row segment and its two neighbours), a parameter so that the row is an array.
 #[inline(always)]
-fn fwd_block<const CO: usize, const XW: usize, const XW2: usize, const FMA: bool>(
+fn fwd_block<
+    const CO: usize,
+    const LIVE: usize,
+    const XW: usize,
+    const XW2: usize,
+    const FMA: bool,
+>(
     inp: &[f32],
     c_in: usize,
     w: &[f32],
@@ -293,10 +305,10 @@ fn fwd_block<const CO: usize, const XW: usize, const XW2: usize, const FMA: bool
         c_in <= MAX_C,
         "conv layers have at most {MAX_C} input channels"
     );
-    const { assert!(XW2 == XW + 2) };
+    const { assert!(XW2 == XW + 2 && LIVE <= CO) };
     let taps: [[[f32; 9]; CO]; MAX_C] = std::array::from_fn(|ci| {
         std::array::from_fn(|j| {
-            if ci < c_in {
+            if ci < c_in && j < LIVE {
                 w[((co0 + j) * c_in + ci) * 9..][..9].try_into().unwrap()
             } else {
                 [0.0; 9]
@@ -307,7 +319,7 @@ fn fwd_block<const CO: usize, const XW: usize, const XW2: usize, const FMA: bool
         for x0 in (0..W).step_by(XW) {
             let mut acc = [[0.0f32; XW]; CO];
             if let Some(b) = bias {
-                for (j, a) in acc.iter_mut().enumerate() {
+                for (j, a) in acc.iter_mut().enumerate().take(LIVE) {
                     *a = [b[co0 + j]; XW];
                 }
             }
@@ -326,7 +338,7 @@ fn fwd_block<const CO: usize, const XW: usize, const XW2: usize, const FMA: bool
                     }
                 }
             }
-            for (j, a) in acc.iter().enumerate() {
+            for (j, a) in acc.iter().enumerate().take(LIVE) {
                 let base = (co0 + j) * PLANE + at(y, x0);
                 let o: &mut [f32; XW] = (&mut out[base..base + XW]).try_into().unwrap();
                 match store {
@@ -737,18 +749,26 @@ mod tests {
                 .map(|_| rng.random_range(-0.5..0.5))
                 .collect();
             let b: Vec<f32> = (0..c_out).map(|_| rng.random_range(-0.5..0.5)).collect();
-            let mut want = planes(c_out);
-            for co in 0..c_out {
-                fwd_block::<1, XW, { XW + 2 }, true>(
-                    &inp,
-                    c_in,
-                    &w,
-                    Some(&b),
-                    co,
-                    &mut want,
-                    Store::Relu,
-                );
-            }
+            // The forward pass as each caller stores it: a ReLU layer, the linear output layer,
+            // and the input gradient's ReLU mask (no bias).
+            let mask = random_planes(c_out, &mut rng);
+            let stores = [
+                (Store::Relu, Some(&b[..])),
+                (Store::Linear, Some(&b[..])),
+                (Store::Mask(&mask), None),
+            ];
+            let want: Vec<Vec<f32>> = stores
+                .iter()
+                .map(|&(store, bias)| {
+                    let mut want = planes(c_out);
+                    for co in 0..c_out {
+                        fwd_block::<1, 1, XW, { XW + 2 }, true>(
+                            &inp, c_in, &w, bias, co, &mut want, store,
+                        );
+                    }
+                    want
+                })
+                .collect();
             let (mut want_dw, mut want_db) = (vec![0.25f32; w.len()], vec![0.5f32; c_out]);
             for co in 0..c_out {
                 wgrad_block::<1, true>(&inp, c_in, &g, co, &mut want_dw);
@@ -762,13 +782,18 @@ mod tests {
                 &mut want_db,
             );
             for &simd in &levels {
-                let mut got = planes(c_out);
-                forward(simd, &inp, c_in, &w, Some(&b), &mut got, c_out, Store::Relu);
                 let (mut dw, mut db) = (vec![0.25f32; w.len()], vec![0.5f32; c_out]);
                 weight_grad(simd, &inp, c_in, &g, c_out, &mut dw, &mut db);
                 let name = simd.name();
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert!(bits(&got) == bits(&want), "{name} forward {c_in}->{c_out}");
+                for (k, &(store, bias)) in stores.iter().enumerate() {
+                    let mut got = planes(c_out);
+                    forward(simd, &inp, c_in, &w, bias, &mut got, c_out, store);
+                    assert!(
+                        bits(&got) == bits(&want[k]),
+                        "{name} forward {c_in}->{c_out}, store {k}"
+                    );
+                }
                 assert!(
                     bits(&dw) == bits(&want_dw),
                     "{name} weight grad {c_in}->{c_out}"
