@@ -2,18 +2,18 @@
 //!
 //! It computes what [`super::burn_learner::BurnLearner`] computes (the same losses, gradients,
 //! Adam and Polyak rules, the same parameter layout and, for a seed, the same initial weights;
-//! `tests/learner.rs` compares the two), about 5x faster on a CPU than burn's `flex` backend:
+//! `tests/learner.rs` compares the two), about 10x faster on a CPU than burn's `flex` backend:
 //!
 //! - the convolutions are [`super::conv`]'s row kernels, compiled for the CPU's [`Simd`] level;
-//! - each sample runs its whole forward and backward pass at once, in one reused scratch, so its
-//!   ~0.9 MB of activations stay in the core's L2 cache; what reads a 512 KiB dense weight runs
-//!   once per group of [`GROUP`] samples instead (the target pass's dense layer: f′ on s′ for
-//!   the TD targets, [`enc_dense_many`]) or once per minibatch (both dense layers' ∂W,
-//!   [`dense_weight_grads`]), each element summed in the per-sample order, so the bits are
-//!   those of a per-sample loop;
-//! - samples are split into fixed groups of [`GROUP`], each accumulating its own gradients, summed
-//!   in group order; the dense ∂W, Adam and the Polyak update are split over threads element by
-//!   element: the result does not depend on the number of threads.
+//! - samples are split into fixed groups of [`GROUP`] ([`pixel_group`]): the convs run sample by
+//!   sample, what reads a 512 KiB dense weight once per group (the encoder's and decoder's dense
+//!   layers and their backward passes, the target pass's dense layer; with AVX2 several
+//!   samples' sums share each weight load, `dense_avx2`), both dense layers' ∂W once per
+//!   minibatch ([`dense_weight_grads`]). Every parameter's gradient sums its samples in order,
+//!   so the bits are those of a loop over whole samples;
+//! - each group accumulates its own gradients, summed in group order; the dense ∂W, Adam and
+//!   the Polyak update are split over threads element by element: the result does not depend
+//!   on the number of threads.
 //!
 //! Parameters are one flat `Vec<f32>` per network, tensor after tensor in burn's visit order and
 //! layout ([`NET_SIZES`], [`ACTOR_SIZES`]): conv weights `[c_out, c_in, 3, 3]`, dense weights
@@ -29,6 +29,9 @@ use super::cacla::{finite, CaclaConfig, LatentBatch, PixelBatch, UpdateStats};
 use super::conv::{self, at, madd, per_level, Simd, Store, H, PLANE, W};
 use super::nets::{ACTIONS, HEAD_HIDDEN, LATENT};
 use crate::render::FRAME_LEN;
+
+#[cfg(target_arch = "x86_64")]
+mod dense_avx2;
 
 /// Pixels of one feature map.
 const HW: usize = H * W;
@@ -280,28 +283,38 @@ impl EncWork {
     }
 }
 
-/// One sample's activations and gradient planes.
+/// One gradient group's activations and gradient planes. Each sample's encoder activations,
+/// d0 and ∂h3 wait in their slot for the layers that run once per group (the dense ones, which
+/// read their 512 KiB weight once for the group); the decoder's planes serve one sample at a
+/// time.
 struct Work {
-    e: EncWork,
-    d0: Vec<f32>,
+    enc: Vec<EncWork>,
+    d0: Vec<Vec<f32>>,
+    gh3: Vec<Vec<f32>>,
+    /// V's hidden layer and δ of each sample.
+    vh: [[f32; HEAD_HIDDEN]; GROUP],
+    delta: [f32; GROUP],
+    /// ∂φ of each sample (the decoder's part, then V's).
+    gphi: [[f32; LATENT]; GROUP],
+    /// [`dec_dense_back_many`]'s lane sums.
+    gphi_lanes: Vec<[[f32; W]; LATENT]>,
     d1: Vec<f32>,
     d2: Vec<f32>,
     d3: Vec<f32>,
     rec: Vec<f32>,
-    vh: [f32; HEAD_HIDDEN],
     ga: Vec<f32>,
     gb: Vec<f32>,
     /// What the group's samples keep for the dense work done once per group or minibatch, at
     /// their index in the group: the dense layers' outer-product factors
-    /// ([`dense_weight_grads`]) and the target pass's h3′.
+    /// ([`dense_weight_grads`]) and h3 unpadded.
     kept: DenseKept,
 }
 
 /// Per sample of a group: φ and ∂(d0's pre-activation) for the decoder dense layer's
 /// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k;
-/// and h3′ of the target pass.
+/// and h3 unpadded.
 /// g and h3 are stored [`blocked`] (the group's samples side by side per block of elements),
-/// h3′ unpadded (`(c·H + y)·W + x`), sample after sample. [`dense_weight_grads`] sums the
+/// `h3_flat` unpadded (`(c·H + y)·W + x`), sample after sample. [`dense_weight_grads`] sums the
 /// products once per minibatch, each ∂W element seeing the multiply-adds of a per-sample update
 /// in the same order, while the two 512 KiB ∂W tensors are written once per update instead of
 /// read and written once per sample.
@@ -310,9 +323,9 @@ struct DenseKept {
     g_dec: Vec<f32>,
     h3: Vec<f32>,
     gphi: [[f32; LATENT]; GROUP],
-    /// h3′ of the target pass f′(s′) of each sample (its TD target's φ′ comes from one
-    /// [`enc_dense_many`] over the group).
-    h3_next: Vec<f32>,
+    /// h3 of each sample unpadded, for [`enc_dense_many`]: first h3′ of the target pass f′(s′)
+    /// (its TD target's φ′), then h3 of f(s).
+    h3_flat: Vec<f32>,
 }
 
 impl DenseKept {
@@ -322,7 +335,7 @@ impl DenseKept {
             g_dec: vec![0.0; GROUP * BOT * HW],
             h3: vec![0.0; GROUP * BOT * HW],
             gphi: [[0.0; LATENT]; GROUP],
-            h3_next: vec![0.0; GROUP * BOT * HW],
+            h3_flat: vec![0.0; GROUP * BOT * HW],
         }
     }
 }
@@ -368,13 +381,17 @@ fn unpad_planes(src: &[f32], dst: &mut [f32]) {
 impl Work {
     fn new() -> Self {
         Self {
-            e: EncWork::new(),
-            d0: conv::planes(BOT),
+            enc: (0..GROUP).map(|_| EncWork::new()).collect(),
+            d0: (0..GROUP).map(|_| conv::planes(BOT)).collect(),
+            gh3: (0..GROUP).map(|_| conv::planes(BOT)).collect(),
+            vh: [[0.0; HEAD_HIDDEN]; GROUP],
+            delta: [0.0; GROUP],
+            gphi: [[0.0; LATENT]; GROUP],
+            gphi_lanes: vec![[[0.0; W]; LATENT]; GROUP],
             d1: conv::planes(4),
             d2: conv::planes(8),
             d3: conv::planes(16),
             rec: conv::planes(3),
-            vh: [0.0; HEAD_HIDDEN],
             ga: conv::planes(16),
             gb: conv::planes(16),
             kept: DenseKept::new(),
@@ -559,16 +576,23 @@ fn enc_dense_impl<const FMA: bool>(h3: &[f32], fw: &[f32], fb: &[f32], phi: &mut
 per_level! {
     /// [`enc_dense`] for `phi.len()` samples at once (h3 of each unpadded in `h3s`, one after
     /// another): W is read once for all of them, and each φ_k sums in `enc_dense`'s order.
-    fn enc_dense_many(h3s: &[f32], fw: &[f32], fb: &[f32], phi: &mut [[f32; LATENT]]) => enc_dense_many_impl
+    fn enc_dense_many(h3s: &[f32], fw: &[f32], fb: &[f32], phi: &mut [[f32; LATENT]]) => enc_dense_many_impl::<LANES>
 }
 
 #[inline(always)]
-fn enc_dense_many_impl<const FMA: bool>(
+fn enc_dense_many_impl<const FMA: bool, const LANES: usize>(
     h3s: &[f32],
     fw: &[f32],
     fb: &[f32],
     phi: &mut [[f32; LATENT]],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if LANES == 8 {
+        // SAFETY: LANES is 8 only in the AVX2 copy, which runs where `Simd::supported` found
+        // AVX2 and FMA.
+        unsafe { dense_avx2::enc_dense_many(h3s, fw, fb, phi) };
+        return;
+    }
     let m = phi.len();
     assert!(m <= GROUP && h3s.len() >= m * BOT * HW);
     let mut acc = [[0.0f32; LATENT]; GROUP];
@@ -592,113 +616,187 @@ fn enc_dense_many_impl<const FMA: bool>(
 }
 
 per_level! {
-    /// d0 = relu(b + Σ_k φ_k·W[k, :]) into 4 padded planes.
-    fn dec_dense(phi: &[f32; LATENT], dfw: &[f32], dfb: &[f32], d0: &mut [f32]) => dec_dense_impl
+    /// d0 = relu(b + Σ_k φ_k·W[k, :]) into 4 padded planes, for each sample of a group
+    /// (`d0[s]` from `phi[s]`): W is read once for the group.
+    fn dec_dense_many(phi: &[[f32; LATENT]], dfw: &[f32], dfb: &[f32], d0: &mut [Vec<f32>]) => dec_dense_many_impl::<LANES>
 }
 
 #[inline(always)]
-fn dec_dense_impl<const FMA: bool>(phi: &[f32; LATENT], dfw: &[f32], dfb: &[f32], d0: &mut [f32]) {
-    for c in 0..BOT {
-        for y in 0..H {
-            let j0 = (c * H + y) * W;
-            let mut acc = [0.0f32; W];
-            acc.copy_from_slice(&dfb[j0..j0 + W]);
-            for (k, &p) in phi.iter().enumerate() {
-                let wr: &[f32; W] = dfw[k * BOT * HW + j0..][..W].try_into().unwrap();
-                for x in 0..W {
-                    acc[x] = madd::<FMA>(p, wr[x], acc[x]);
-                }
-            }
-            let dst = &mut d0[c * PLANE + at(y, 0)..][..W];
-            for x in 0..W {
-                dst[x] = acc[x].max(0.0);
-            }
-        }
-    }
-}
-
-per_level! {
-    /// Backward pass of [`dec_dense`] from `g` (4 planes, already through the ReLU), but for ∂W
-    /// (deferred to [`dense_weight_grads`]): ∂b_j += g_j, ∂φ_k += Σ_j W[k, j]·g_j.
-    fn dec_dense_back(
-        dfw: &[f32],
-        g: &[f32],
-        db: &mut [f32],
-        gphi: &mut [f32; LATENT],
-    ) => dec_dense_back_impl
-}
-
-#[inline(always)]
-fn dec_dense_back_impl<const FMA: bool>(
+fn dec_dense_many_impl<const FMA: bool, const LANES: usize>(
+    phi: &[[f32; LATENT]],
     dfw: &[f32],
-    g: &[f32],
-    db: &mut [f32],
-    gphi: &mut [f32; LATENT],
+    dfb: &[f32],
+    d0: &mut [Vec<f32>],
 ) {
-    let mut acc = [[0.0f32; W]; LATENT];
+    #[cfg(target_arch = "x86_64")]
+    if LANES == 8 {
+        // SAFETY: as in `enc_dense_many_impl`.
+        unsafe { dense_avx2::dec_dense_many(phi, dfw, dfb, d0) };
+        return;
+    }
     for c in 0..BOT {
         for y in 0..H {
             let j0 = (c * H + y) * W;
-            let gs: &[f32; W] = g[c * PLANE + at(y, 0)..][..W].try_into().unwrap();
-            let b: &mut [f32; W] = (&mut db[j0..j0 + W]).try_into().unwrap();
-            for x in 0..W {
-                b[x] += gs[x];
-            }
-            for k in 0..LATENT {
-                let wr: &[f32; W] = dfw[k * BOT * HW + j0..][..W].try_into().unwrap();
-                let a = &mut acc[k];
+            let wr: [&[f32; W]; LATENT] =
+                std::array::from_fn(|k| dfw[k * BOT * HW + j0..][..W].try_into().unwrap());
+            for (p, d) in phi.iter().zip(d0.iter_mut()) {
+                let mut acc = [0.0f32; W];
+                acc.copy_from_slice(&dfb[j0..j0 + W]);
+                for k in 0..LATENT {
+                    for x in 0..W {
+                        acc[x] = madd::<FMA>(p[k], wr[k][x], acc[x]);
+                    }
+                }
+                let dst = &mut d[c * PLANE + at(y, 0)..][..W];
                 for x in 0..W {
-                    a[x] = madd::<FMA>(wr[x], gs[x], a[x]);
+                    dst[x] = acc[x].max(0.0);
                 }
             }
         }
     }
-    for k in 0..LATENT {
-        gphi[k] += acc[k].iter().sum::<f32>();
+}
+
+per_level! {
+    /// Backward pass of [`dec_dense_many`] for its first `gphi.len()` samples, from their g
+    /// (through the ReLU; [`blocked`] by [`DEC_JB`] in `g_dec`), but for ∂W (deferred to
+    /// [`dense_weight_grads`]): ∂b_j += g_j and ∂φ_k += Σ_j W[k, j]·g_j, summed per lane x of
+    /// a row over the rows, then over the lanes (in `lanes`). W is read once for the group.
+    fn dec_dense_back_many(
+        dfw: &[f32],
+        g_dec: &[f32],
+        db: &mut [f32],
+        gphi: &mut [[f32; LATENT]],
+        lanes: &mut [[[f32; W]; LATENT]],
+    ) => dec_dense_back_many_impl::<LANES>
+}
+
+#[inline(always)]
+fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
+    dfw: &[f32],
+    g_dec: &[f32],
+    db: &mut [f32],
+    gphi: &mut [[f32; LATENT]],
+    lanes: &mut [[[f32; W]; LATENT]],
+) {
+    let m = gphi.len();
+    assert!(m <= GROUP && lanes.len() >= m);
+    for s in 0..m {
+        for j in (0..BOT * HW).step_by(DEC_JB) {
+            let g = &g_dec[blocked::<DEC_JB>(j, s)..][..DEC_JB];
+            for (b, g) in db[j..j + DEC_JB].iter_mut().zip(g) {
+                *b += g;
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    let done = if LANES == 8 {
+        // SAFETY: as in `enc_dense_many_impl`.
+        unsafe { dense_avx2::dec_dense_back_lanes(dfw, g_dec, m, lanes) };
+        true
+    } else {
+        false
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = false;
+    if !done {
+        dec_dense_back_lanes::<FMA>(dfw, g_dec, m, lanes);
+    }
+    for (gp, l) in gphi.iter_mut().zip(lanes.iter()) {
+        for k in 0..LATENT {
+            gp[k] += l[k].iter().sum::<f32>();
+        }
+    }
+}
+
+/// `lanes[s][k][x] = Σ_rows W[k, row·W + x]·g_s[row·W + x]`, the rows in order from 0, for the
+/// first `m` samples.
+#[inline(always)]
+fn dec_dense_back_lanes<const FMA: bool>(
+    dfw: &[f32],
+    g_dec: &[f32],
+    m: usize,
+    lanes: &mut [[[f32; W]; LATENT]],
+) {
+    for l in lanes.iter_mut().take(m) {
+        *l = [[0.0; W]; LATENT];
+    }
+    for j0 in (0..BOT * HW).step_by(W) {
+        let gs: [[f32; W]; GROUP] = std::array::from_fn(|s| {
+            let mut row = [0.0f32; W];
+            if s < m {
+                for (x0, seg) in row.chunks_exact_mut(DEC_JB).enumerate() {
+                    let i = blocked::<DEC_JB>(j0 + x0 * DEC_JB, s);
+                    seg.copy_from_slice(&g_dec[i..i + DEC_JB]);
+                }
+            }
+            row
+        });
+        for k in 0..LATENT {
+            let wr: &[f32; W] = dfw[k * BOT * HW + j0..][..W].try_into().unwrap();
+            for (g, l) in gs.iter().zip(lanes.iter_mut()).take(m) {
+                let a = &mut l[k];
+                for x in 0..W {
+                    a[x] = madd::<FMA>(wr[x], g[x], a[x]);
+                }
+            }
+        }
     }
 }
 
 per_level! {
-    /// Backward pass of [`enc_dense`] from ∂φ (through φ's ReLU), but for ∂W (deferred to
-    /// [`dense_weight_grads`]): ∂b += ∂φ, and ∂h3 = (Wᵀ∂φ) masked by h3 > 0 into `gh3` (4 planes).
-    /// `eft` is W transposed.
-    fn enc_dense_back(
-        h3: &[f32],
+    /// Backward pass of [`enc_dense_many`] from each sample's ∂φ (through φ's ReLU), but for ∂W
+    /// (deferred to [`dense_weight_grads`]): ∂b += ∂φ, and ∂h3 = (Wᵀ∂φ) masked by h3 > 0 into
+    /// `gh3[s]` (4 planes), for the first `gphi.len()` samples of `enc`. `eft` is W
+    /// transposed, read once for the group.
+    fn enc_dense_back_many(
+        enc: &[EncWork],
         eft: &[f32],
-        gphi: &[f32; LATENT],
+        gphi: &[[f32; LATENT]],
         db: &mut [f32],
-        gh3: &mut [f32],
-    ) => enc_dense_back_impl
+        gh3: &mut [Vec<f32>],
+    ) => enc_dense_back_many_impl::<LANES>
 }
 
 #[inline(always)]
-fn enc_dense_back_impl<const FMA: bool>(
-    h3: &[f32],
+fn enc_dense_back_many_impl<const FMA: bool, const LANES: usize>(
+    enc: &[EncWork],
     eft: &[f32],
-    gphi: &[f32; LATENT],
+    gphi: &[[f32; LATENT]],
     db: &mut [f32],
-    gh3: &mut [f32],
+    gh3: &mut [Vec<f32>],
 ) {
-    for k in 0..LATENT {
-        db[k] += gphi[k];
+    for gp in gphi {
+        for k in 0..LATENT {
+            db[k] += gp[k];
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if LANES == 8 {
+        // SAFETY: as in `enc_dense_many_impl`.
+        unsafe { dense_avx2::enc_dense_back_many(enc, eft, gphi, gh3) };
+        return;
     }
     for c in 0..BOT {
         for y in 0..H {
             let i0 = (c * H + y) * W;
-            let hrow: &[f32; W] = h3[c * PLANE + at(y, 0)..][..W].try_into().unwrap();
-            let mut gh = [0.0f32; W];
-            for k in 0..LATENT {
-                let wr: &[f32; W] = eft[k * BOT * HW + i0..][..W].try_into().unwrap();
-                for x in 0..W {
-                    gh[x] = madd::<FMA>(gphi[k], wr[x], gh[x]);
+            let wr: [&[f32; W]; LATENT] =
+                std::array::from_fn(|k| eft[k * BOT * HW + i0..][..W].try_into().unwrap());
+            for ((gp, e), out) in gphi.iter().zip(enc).zip(gh3.iter_mut()) {
+                let hrow: &[f32; W] = e.h3[c * PLANE + at(y, 0)..][..W].try_into().unwrap();
+                let mut gh = [0.0f32; W];
+                for k in 0..LATENT {
+                    for x in 0..W {
+                        gh[x] = madd::<FMA>(gp[k], wr[k][x], gh[x]);
+                    }
                 }
-            }
-            let dst: &mut [f32; W] = (&mut gh3[c * PLANE + at(y, 0)..][..W]).try_into().unwrap();
-            for x in 0..W {
-                // gh where h3 > 0, else +0.0, as bits (a compare and an AND; an `if` became a
-                // branch per pixel, unpredictable on ReLU activations).
-                let keep = 0u32.wrapping_sub((hrow[x] > 0.0) as u32);
-                dst[x] = f32::from_bits(gh[x].to_bits() & keep);
+                let dst: &mut [f32; W] =
+                    (&mut out[c * PLANE + at(y, 0)..][..W]).try_into().unwrap();
+                for x in 0..W {
+                    // gh where h3 > 0, else +0.0, as bits (a compare and an AND; an `if` became
+                    // a branch per pixel, unpredictable on ReLU activations).
+                    let keep = 0u32.wrapping_sub((hrow[x] > 0.0) as u32);
+                    dst[x] = f32::from_bits(gh[x].to_bits() & keep);
+                }
             }
         }
     }
@@ -931,32 +1029,131 @@ fn actor_head(actor: &[f32], phi: &[f32; LATENT], h: &mut [f32; HEAD_HIDDEN]) ->
     })
 }
 
-/// Forward and backward pass of one pixel sample for Eq. 5, gradients added to `grads` (but for
-/// the dense ∂W: the factors are kept at `slot`, the sample's index in its group).
-/// Returns (δ, Σ (rec − s)²).
+/// One gradient group's samples `rows` of `b` for Eq. 5: their TD targets from the target
+/// networks, the forward and backward passes, gradients added to `g` (but for the dense ∂W,
+/// whose factors are kept in `wk.kept` for [`dense_weight_grads`]). Every parameter's gradient
+/// sums its samples in order, as a loop over whole samples would. Returns (δ, Σ (rec − s)²)
+/// of each sample.
 #[allow(clippy::too_many_arguments)]
-fn pixel_sample(
+fn pixel_group(
+    simd: Simd,
+    net: &[f32],
+    target: &[f32],
+    gamma: f32,
+    prep: &Prepared,
+    coef: Coef,
+    b: &PixelBatch,
+    rows: Range<usize>,
+    wk: &mut Work,
+    g: &mut [f32],
+) -> (Vec<f32>, Vec<f32>) {
+    let w = |i| ten(net, &NET_OFF, i);
+    let m = rows.len();
+    fn frame(f: &[u8], i: usize) -> &[u8] {
+        &f[i * FRAME_LEN..(i + 1) * FRAME_LEN]
+    }
+    // ---- y = r + γ(1 − done)·V′(f′(s′)): the convs sample by sample in one scratch, the dense
+    //      layer for the group at once.
+    for (s, i) in rows.clone().enumerate() {
+        encoder_convs(simd, target, frame(b.s_next, i), &mut wk.enc[0]);
+        unpad_planes(
+            &wk.enc[0].h3,
+            &mut wk.kept.h3_flat[s * BOT * HW..][..BOT * HW],
+        );
+    }
+    let mut phi = [[0.0f32; LATENT]; GROUP];
+    let (tw, tb) = (ten(target, &NET_OFF, t::EFW), ten(target, &NET_OFF, t::EFB));
+    enc_dense_many(simd, &wk.kept.h3_flat, tw, tb, &mut phi[..m]);
+    let y: Vec<f32> = rows
+        .clone()
+        .enumerate()
+        .map(|(s, i)| td_target(target, gamma, &phi[s], b.r[i], b.terminal[i], &mut wk.vh[s]))
+        .collect();
+
+    // ---- forward through f: the convs per sample (their activations kept), the dense layer
+    //      and g's dense layer for the group.
+    for (s, i) in rows.clone().enumerate() {
+        encoder_convs(simd, net, frame(b.s, i), &mut wk.enc[s]);
+        unpad_planes(
+            &wk.enc[s].h3,
+            &mut wk.kept.h3_flat[s * BOT * HW..][..BOT * HW],
+        );
+    }
+    enc_dense_many(simd, &wk.kept.h3_flat, w(t::EFW), w(t::EFB), &mut phi[..m]);
+    for (e, p) in wk.enc.iter_mut().zip(&phi[..m]) {
+        e.phi = *p;
+    }
+    dec_dense_many(simd, &phi[..m], w(t::DFW), w(t::DFB), &mut wk.d0[..m]);
+
+    // ---- per sample: g's convs and V forward, the loss gradients, back through g's convs.
+    let sq: Vec<f32> = (y.iter().enumerate())
+        .map(|(s, &ys)| decoder_sample(simd, net, prep, coef, ys, wk, s, g))
+        .collect();
+
+    // ---- back through g's dense layer (the group at once), then V, then φ's ReLU.
+    wk.gphi = [[0.0; LATENT]; GROUP];
+    let (_, db) = grad_of(g, t::DFW);
+    dec_dense_back_many(
+        simd,
+        w(t::DFW),
+        &wk.kept.g_dec,
+        db,
+        &mut wk.gphi[..m],
+        &mut wk.gphi_lanes,
+    );
+    let mut deltas = Vec::with_capacity(m);
+    for (s, i) in rows.enumerate() {
+        let delta = wk.delta[s];
+        deltas.push(delta);
+        // ∂V = −coef·w·δ.
+        let gv = -coef.critic * b.weight[i] * delta;
+        let gc = &mut g[CRITIC_BASE..CRITIC_BASE + CRITIC_LEN];
+        let (e, gphi) = (&wk.enc[s], &mut wk.gphi[s]);
+        critic_head_back(net, &e.phi, &wk.vh[s], gv, gc, Some(gphi));
+        for (gk, &pk) in gphi.iter_mut().zip(&e.phi) {
+            if pk <= 0.0 {
+                *gk = 0.0;
+            }
+        }
+        wk.kept.gphi[s] = *gphi;
+        keep_blocked::<ENC_IB>(&e.h3, &mut wk.kept.h3, s);
+    }
+
+    // ---- back through f: the dense layer for the group, then e3 (8→4), e2 (16→8), e1 (3→16)
+    //      per sample.
+    let (_, db) = grad_of(g, t::EFW);
+    let (enc, gh3) = (&wk.enc[..m], &mut wk.gh3[..m]);
+    enc_dense_back_many(simd, enc, &prep.eft, &wk.gphi[..m], db, gh3);
+    for (e, gh3) in enc.iter().zip(gh3.iter()) {
+        conv_backward(simd, E3, &prep.e3t, &e.h2, gh3, g, Some(&mut wk.ga));
+        conv_backward(simd, E2, &prep.e2t, &e.h1, &wk.ga, g, Some(&mut wk.gb));
+        conv_backward(simd, E1, &[], &e.x, &wk.gb, g, None);
+    }
+    (deltas, sq)
+}
+
+/// g's convs (d1..d4) and V on sample `slot` of a group (its d0 and φ ready), the sigmoid
+/// output's loss gradient, and the backward pass through g's convs down to ∂(d0's
+/// pre-activation), kept for the dense layer; δ and V's hidden layer into the slot. Returns
+/// Σ (rec − s)².
+#[allow(clippy::too_many_arguments)]
+fn decoder_sample(
     simd: Simd,
     net: &[f32],
     prep: &Prepared,
-    frame: &[u8],
-    y_td: f32,
-    weight: f32,
     coef: Coef,
+    y_td: f32,
     wk: &mut Work,
     slot: usize,
     g: &mut [f32],
-) -> (f32, f32) {
-    let w = |i| ten(net, &NET_OFF, i);
-    // ---- forward: f, g, V
-    encoder(simd, net, frame, &mut wk.e);
-    dec_dense(simd, &wk.e.phi, w(t::DFW), w(t::DFB), &mut wk.d0);
-    conv_forward(simd, net, D1, &wk.d0, &mut wk.d1, Store::Relu);
+) -> f32 {
+    let (d0, e) = (&wk.d0[slot], &wk.enc[slot]);
+    conv_forward(simd, net, D1, d0, &mut wk.d1, Store::Relu);
     conv_forward(simd, net, D2, &wk.d1, &mut wk.d2, Store::Relu);
     conv_forward(simd, net, D3, &wk.d2, &mut wk.d3, Store::Relu);
     conv_forward(simd, net, D4, &wk.d3, &mut wk.rec, Store::Linear);
-    let v = critic_head(net, &wk.e.phi, &mut wk.vh);
-    let delta = y_td - v;
+    let v = critic_head(net, &e.phi, &mut wk.vh[slot]);
+    wk.delta[slot] = y_td - v;
 
     // ---- ∂/∂z of the sigmoid output: coef·(rec − s)·rec·(1 − rec), into ga (3 planes).
     let mut sq = 0.0f32;
@@ -966,43 +1163,21 @@ fn pixel_sample(
             for x in 0..W {
                 let r = 1.0 / (1.0 + (-wk.rec[i0 + x]).exp());
                 wk.rec[i0 + x] = r;
-                let d = r - wk.e.x[i0 + x];
+                let d = r - e.x[i0 + x];
                 sq += d * d;
                 wk.ga[i0 + x] = coef.rec * d * r * (1.0 - r);
             }
         }
     }
 
-    // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4), dense 16→8192.
+    // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4).
     conv_backward(simd, D4, &prep.d4t, &wk.d3, &wk.ga, g, Some(&mut wk.gb));
     conv_backward(simd, D3, &prep.d3t, &wk.d2, &wk.gb, g, Some(&mut wk.ga));
     conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
-    conv_backward(simd, D1, &prep.d1t, &wk.d0, &wk.gb, g, Some(&mut wk.ga));
-    let mut gphi = [0.0f32; LATENT];
-    wk.kept.phi[slot] = wk.e.phi;
+    conv_backward(simd, D1, &prep.d1t, d0, &wk.gb, g, Some(&mut wk.ga));
+    wk.kept.phi[slot] = e.phi;
     keep_blocked::<DEC_JB>(&wk.ga, &mut wk.kept.g_dec, slot);
-    let (_, db) = grad_of(g, t::DFW);
-    dec_dense_back(simd, w(t::DFW), &wk.ga, db, &mut gphi);
-
-    // ---- backward through V: ∂V = −coef·w·δ.
-    let gv = -coef.critic * weight * delta;
-    let gc = &mut g[CRITIC_BASE..CRITIC_BASE + CRITIC_LEN];
-    critic_head_back(net, &wk.e.phi, &wk.vh, gv, gc, Some(&mut gphi));
-
-    // ---- backward through f: φ = relu(dense), then e3 (8→4), e2 (16→8), e1 (3→16).
-    for (gk, &pk) in gphi.iter_mut().zip(&wk.e.phi) {
-        if pk <= 0.0 {
-            *gk = 0.0;
-        }
-    }
-    wk.kept.gphi[slot] = gphi;
-    keep_blocked::<ENC_IB>(&wk.e.h3, &mut wk.kept.h3, slot);
-    let (_, db) = grad_of(g, t::EFW);
-    enc_dense_back(simd, &wk.e.h3, &prep.eft, &gphi, db, &mut wk.gb);
-    conv_backward(simd, E3, &prep.e3t, &wk.e.h2, &wk.gb, g, Some(&mut wk.ga));
-    conv_backward(simd, E2, &prep.e2t, &wk.e.h1, &wk.ga, g, Some(&mut wk.gb));
-    conv_backward(simd, E1, &[], &wk.e.x, &wk.gb, g, None);
-    (delta, sq)
+    sq
 }
 
 /// The hand-written learner (see the module doc).
@@ -1159,27 +1334,10 @@ impl CpuLearner {
                     g[r].fill(0.0);
                 }
                 let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
-                let mut deltas = Vec::with_capacity(rows.len());
-                let mut sq = 0.0f32;
-                // The TD targets from the target networks (f′, V′) on s′: the convs sample by
-                // sample in the same scratch, the dense layer for the group at once.
-                for (s, i) in rows.clone().enumerate() {
-                    let f_next = &b.s_next[i * FRAME_LEN..(i + 1) * FRAME_LEN];
-                    encoder_convs(simd, target, f_next, &mut wk.e);
-                    unpad_planes(&wk.e.h3, &mut wk.kept.h3_next[s * BOT * HW..][..BOT * HW]);
-                }
-                let mut phi_next = [[0.0f32; LATENT]; GROUP];
-                let (fw, fb) = (ten(target, &NET_OFF, t::EFW), ten(target, &NET_OFF, t::EFB));
-                enc_dense_many(simd, &wk.kept.h3_next, fw, fb, &mut phi_next[..rows.len()]);
-                for (s, i) in rows.enumerate() {
-                    let (r, done) = (b.r[i], b.terminal[i]);
-                    let yi = td_target(target, gamma, &phi_next[s], r, done, &mut wk.vh);
-                    let f = &b.s[i * FRAME_LEN..(i + 1) * FRAME_LEN];
-                    let wi = b.weight[i];
-                    let (d, sq_s) = pixel_sample(simd, net, &prep, f, yi, wi, coef, wk, s, g);
-                    deltas.push(d);
-                    sq += sq_s;
-                }
+                let (deltas, sq) =
+                    pixel_group(simd, net, target, gamma, &prep, coef, b, rows, wk, g);
+                // Σ over the group's samples in order.
+                let sq = sq.iter().fold(0.0f32, |a, s| a + s);
                 (deltas, sq)
             })
             .collect();
@@ -1409,5 +1567,95 @@ mod tests {
         n.target.pop();
         let e = CpuLearner::new(CaclaConfig::default(), n).err().unwrap();
         assert!(e.to_string().contains("target"), "{e}");
+    }
+
+    /// The AVX2 dense kernels (`dense_avx2`) give the bits of their portable twins (the same
+    /// fused loops compiled without the AVX2 path), for every group size 1..=8 (their blocks
+    /// of 4, 2 and 1 samples), and so do the dense ∂W tiles.
+    #[test]
+    fn the_avx2_dense_kernels_give_the_bits_of_the_plain_loops() {
+        use rand::{Rng, SeedableRng};
+        if !Simd::Avx2.supported() {
+            return;
+        }
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        let mut rand =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let (w, wb, h3s) = (
+            rand(BOT * HW * LATENT),
+            rand(BOT * HW),
+            rand(GROUP * BOT * HW),
+        );
+        let (g_dec, gp) = (rand(GROUP * BOT * HW), rand(GROUP * LATENT));
+        let mut enc: Vec<EncWork> = (0..GROUP).map(|_| EncWork::new()).collect();
+        for (s, e) in enc.iter_mut().enumerate() {
+            unpad_inverse(&h3s[s * BOT * HW..][..BOT * HW], &mut e.h3);
+        }
+        let phis: Vec<[f32; LATENT]> = (0..GROUP)
+            .map(|s| std::array::from_fn(|k| gp[s * LATENT + k]))
+            .collect();
+        for m in 1..=GROUP {
+            let name = |what: &str| format!("{what}, {m} samples");
+            // f's dense layer.
+            let (mut want, mut got) = (vec![[0.0f32; LATENT]; m], vec![[0.0f32; LATENT]; m]);
+            enc_dense_many_impl::<true, 16>(&h3s, &w, &wb[..LATENT], &mut want);
+            enc_dense_many(Simd::Avx2, &h3s, &w, &wb[..LATENT], &mut got);
+            assert!(
+                bits(want.as_flattened()) == bits(got.as_flattened()),
+                "{}",
+                name("enc_dense_many")
+            );
+            // g's dense layer.
+            let mut want: Vec<Vec<f32>> = (0..m).map(|_| conv::planes(BOT)).collect();
+            let mut got = want.clone();
+            dec_dense_many_impl::<true, 16>(&phis[..m], &w, &wb, &mut want);
+            dec_dense_many(Simd::Avx2, &phis[..m], &w, &wb, &mut got);
+            assert!(
+                bits(want.concat().as_slice()) == bits(got.concat().as_slice()),
+                "{}",
+                name("dec_dense_many")
+            );
+            // Their backward passes.
+            let (mut db_w, mut db_g) = (vec![0.5f32; BOT * HW], vec![0.5f32; BOT * HW]);
+            let (mut gw, mut gg) = (phis[..m].to_vec(), phis[..m].to_vec());
+            let mut lanes = vec![[[0.0f32; W]; LATENT]; GROUP];
+            dec_dense_back_many_impl::<true, 16>(&w, &g_dec, &mut db_w, &mut gw, &mut lanes);
+            dec_dense_back_many(Simd::Avx2, &w, &g_dec, &mut db_g, &mut gg, &mut lanes);
+            assert!(
+                bits(gw.as_flattened()) == bits(gg.as_flattened()),
+                "{}",
+                name("dec_dense_back_many ∂φ")
+            );
+            assert!(
+                bits(&db_w) == bits(&db_g),
+                "{}",
+                name("dec_dense_back_many ∂b")
+            );
+            let mut want: Vec<Vec<f32>> = (0..m).map(|_| conv::planes(BOT)).collect();
+            let mut got = want.clone();
+            let (mut db_w, mut db_g) = (vec![0.5f32; LATENT], vec![0.5f32; LATENT]);
+            enc_dense_back_many_impl::<true, 16>(&enc[..m], &w, &phis[..m], &mut db_w, &mut want);
+            enc_dense_back_many(Simd::Avx2, &enc[..m], &w, &phis[..m], &mut db_g, &mut got);
+            assert!(
+                bits(want.concat().as_slice()) == bits(got.concat().as_slice()),
+                "{}",
+                name("enc_dense_back_many ∂h3")
+            );
+            assert!(
+                bits(&db_w) == bits(&db_g),
+                "{}",
+                name("enc_dense_back_many ∂b")
+            );
+        }
+    }
+
+    /// Unpadded planes into padded ones (the inverse of `unpad_planes`).
+    fn unpad_inverse(src: &[f32], dst: &mut [f32]) {
+        for c in 0..BOT {
+            for y in 0..H {
+                dst[c * PLANE + at(y, 0)..][..W].copy_from_slice(&src[(c * H + y) * W..][..W]);
+            }
+        }
     }
 }
