@@ -336,8 +336,8 @@ pub fn learner(
         vec![1.0f32; batch],
     );
     let pb = PixelBatch {
-        s: &frames,
-        s_next: &frames,
+        s: (&frames).into(),
+        s_next: (&frames).into(),
         a: &a,
         r: &r,
         terminal: &t,

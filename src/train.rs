@@ -27,7 +27,7 @@ use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
-use crate::agent::cacla::{LatentBatch, PixelBatch};
+use crate::agent::cacla::{Frames, LatentBatch, PixelBatch};
 use crate::agent::learner::{Learner, LearnerBackend};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
 use crate::config::{TargetUpdates, TrainConfig};
@@ -504,20 +504,17 @@ impl Trainer {
             .per
             .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
         let b = &self.b_pixel;
-        let mut fs = Vec::with_capacity(s.index.len() * FRAME_LEN);
-        let mut fn_ = Vec::with_capacity(s.index.len() * FRAME_LEN);
-        for &i in &s.index {
-            fs.extend_from_slice(b.frame(i));
-            fn_.extend_from_slice(b.next_frame(i));
-        }
+        // The frames where the buffer keeps them (no copy into the minibatch).
+        let fs: Vec<&[u8]> = s.index.iter().map(|&i| b.frame(i)).collect();
+        let fn_: Vec<&[u8]> = s.index.iter().map(|&i| b.next_frame(i)).collect();
         let a: Vec<[f32; 2]> = s.index.iter().map(|&i| b.action(i)).collect();
         let r: Vec<f32> = s.index.iter().map(|&i| b.reward(i)).collect();
         let t: Vec<bool> = s.index.iter().map(|&i| b.terminal(i)).collect();
         let st = self
             .learner
             .pixel_update(&PixelBatch {
-                s: &fs,
-                s_next: &fn_,
+                s: Frames::Each(&fs),
+                s_next: Frames::Each(&fn_),
                 a: &a,
                 r: &r,
                 terminal: &t,

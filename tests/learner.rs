@@ -41,8 +41,8 @@ fn the_cpu_learner_is_bit_identical_on_1_and_2_threads() {
             let frames = common::frames(20);
             let n = 20;
             let b = lagrasp::agent::cacla::PixelBatch {
-                s: &frames,
-                s_next: &frames,
+                s: (&frames).into(),
+                s_next: (&frames).into(),
                 a: &vec![[0.2, -0.1]; n],
                 r: &(0..n).map(|i| i as f32 - 9.0).collect::<Vec<_>>(),
                 terminal: &vec![false; n],

@@ -126,7 +126,7 @@ impl BurnLearner {
         let phi_next = self
             .target
             .encoder
-            .forward(frames_to_tensor(b.s_next, &inner));
+            .forward(frames_to_tensor(&b.s_next.packed(), &inner));
         let v_next = self.target.critic.forward(phi_next);
         let y = column(b.r, &inner)
             + v_next
@@ -134,7 +134,7 @@ impl BurnLearner {
                 .mul_scalar(self.cfg.gamma);
         let y = Tensor::from_inner(y);
 
-        let s = frames_to_tensor(b.s, &self.device);
+        let s = frames_to_tensor(&b.s.packed(), &self.device);
         let phi = self.net.encoder.forward(s.clone());
         let rec = self.net.decoder.forward(phi.clone());
         let v = self.net.critic.forward(phi);

@@ -16,7 +16,10 @@
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
+use std::borrow::Cow;
+
 use super::nets::LATENT;
+use crate::render::FRAME_LEN;
 
 /// Hyperparameters of the learner (paper §V unless said otherwise).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -87,10 +90,69 @@ impl Default for CaclaConfig {
     }
 }
 
-/// A pixel minibatch: frames `[B, 3, 32, 64]` u8, s′ the same, and per-row data.
+/// The frames of a pixel minibatch, [`FRAME_LEN`] bytes each (`[3, 32, 64]` u8): one buffer of
+/// consecutive frames, or one slice per sample (a replay buffer's own storage, gathered without
+/// a copy).
+#[derive(Clone, Copy, Debug)]
+pub enum Frames<'a> {
+    Packed(&'a [u8]),
+    Each(&'a [&'a [u8]]),
+}
+
+impl<'a> Frames<'a> {
+    /// The number of frames (a partial frame in a packed buffer is not one).
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Packed(f) => f.len() / FRAME_LEN,
+            Self::Each(f) => f.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Frame `i`.
+    pub fn get(&self, i: usize) -> &'a [u8] {
+        match self {
+            Self::Packed(f) => &f[i * FRAME_LEN..(i + 1) * FRAME_LEN],
+            Self::Each(f) => f[i],
+        }
+    }
+
+    /// Whether every frame is whole: a packed buffer of whole frames, slices of FRAME_LEN.
+    pub fn whole(&self) -> bool {
+        match self {
+            Self::Packed(f) => f.len().is_multiple_of(FRAME_LEN),
+            Self::Each(f) => f.iter().all(|f| f.len() == FRAME_LEN),
+        }
+    }
+
+    /// All frames in one buffer (a copy of sliced ones).
+    pub fn packed(&self) -> Cow<'a, [u8]> {
+        match self {
+            Self::Packed(f) => Cow::Borrowed(f),
+            Self::Each(f) => Cow::Owned(f.concat()),
+        }
+    }
+}
+
+impl<'a> From<&'a [u8]> for Frames<'a> {
+    fn from(f: &'a [u8]) -> Self {
+        Self::Packed(f)
+    }
+}
+
+impl<'a> From<&'a Vec<u8>> for Frames<'a> {
+    fn from(f: &'a Vec<u8>) -> Self {
+        Self::Packed(f)
+    }
+}
+
+/// A pixel minibatch: frames s and s′, and per-row data.
 pub struct PixelBatch<'a> {
-    pub s: &'a [u8],
-    pub s_next: &'a [u8],
+    pub s: Frames<'a>,
+    pub s_next: Frames<'a>,
     pub a: &'a [[f32; 2]],
     pub r: &'a [f32],
     pub terminal: &'a [bool],

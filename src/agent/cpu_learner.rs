@@ -1049,13 +1049,10 @@ fn pixel_group(
 ) -> (Vec<f32>, Vec<f32>) {
     let w = |i| ten(net, &NET_OFF, i);
     let m = rows.len();
-    fn frame(f: &[u8], i: usize) -> &[u8] {
-        &f[i * FRAME_LEN..(i + 1) * FRAME_LEN]
-    }
     // ---- y = r + γ(1 − done)·V′(f′(s′)): the convs sample by sample in one scratch, the dense
     //      layer for the group at once.
     for (s, i) in rows.clone().enumerate() {
-        encoder_convs(simd, target, frame(b.s_next, i), &mut wk.enc[0]);
+        encoder_convs(simd, target, b.s_next.get(i), &mut wk.enc[0]);
         unpad_planes(
             &wk.enc[0].h3,
             &mut wk.kept.h3_flat[s * BOT * HW..][..BOT * HW],
@@ -1073,7 +1070,7 @@ fn pixel_group(
     // ---- forward through f: the convs per sample (their activations kept), the dense layer
     //      and g's dense layer for the group.
     for (s, i) in rows.clone().enumerate() {
-        encoder_convs(simd, net, frame(b.s, i), &mut wk.enc[s]);
+        encoder_convs(simd, net, b.s.get(i), &mut wk.enc[s]);
         unpad_planes(
             &wk.enc[s].h3,
             &mut wk.kept.h3_flat[s * BOT * HW..][..BOT * HW],
@@ -1310,7 +1307,7 @@ impl CpuLearner {
     /// One Adam step of Eq. 5 on a pixel minibatch (see [`super::learner::Learner::pixel_update`]).
     pub fn pixel_update(&mut self, b: &PixelBatch) -> Result<UpdateStats> {
         let n = b.r.len();
-        assert_eq!(b.s.len(), n * FRAME_LEN);
+        assert!(b.s.len() == n && b.s_next.len() == n && b.s.whole() && b.s_next.whole());
         let prep = Prepared::new(&self.nets.net);
         let coef = Coef {
             rec: 2.0 * self.cfg.lambda_rec / (n as f32 * self.cfg.rec_reduction.per_frame()),
@@ -1648,6 +1645,44 @@ mod tests {
                 name("enc_dense_back_many ∂b")
             );
         }
+    }
+
+    /// A minibatch of frames sliced where a replay buffer keeps them updates the networks as
+    /// the same frames packed into one buffer.
+    #[test]
+    fn sliced_frames_update_as_packed_ones() {
+        use super::super::cacla::Frames;
+        use rand::{Rng, SeedableRng};
+        let n = 12;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let packed: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
+        let (s, s_next) = packed.split_at(n * FRAME_LEN);
+        let each = |f: &[u8]| -> Vec<Vec<u8>> { f.chunks(FRAME_LEN).map(<[u8]>::to_vec).collect() };
+        let (s_own, s_next_own) = (each(s), each(s_next));
+        let s_each: Vec<&[u8]> = s_own.iter().map(|f| &f[..]).collect();
+        let s_next_each: Vec<&[u8]> = s_next_own.iter().map(|f| &f[..]).collect();
+        let (a, r, t, w) = (
+            vec![[0.3f32, -0.4]; n],
+            vec![1.5f32; n],
+            vec![false; n],
+            vec![0.8f32; n],
+        );
+        let update = |s: Frames, s_next: Frames| {
+            let mut l = learner();
+            let b = PixelBatch {
+                s,
+                s_next,
+                a: &a,
+                r: &r,
+                terminal: &t,
+                weight: &w,
+            };
+            let st = l.pixel_update(&b).unwrap();
+            (l.nets.net, st.td_error)
+        };
+        let want = update(Frames::Packed(s), Frames::Packed(s_next));
+        let got = update(Frames::Each(&s_each), Frames::Each(&s_next_each));
+        assert!(want == got);
     }
 
     /// Unpadded planes into padded ones (the inverse of `unpad_planes`).

@@ -387,8 +387,8 @@ mod tests {
             let mut l = Learner::new(CaclaConfig::default(), &be, 1).unwrap();
             let n = 16;
             let b = PixelBatch {
-                s: &frames,
-                s_next: &frames,
+                s: (&frames).into(),
+                s_next: (&frames).into(),
                 a: &vec![[0.0; 2]; n],
                 r: &vec![0.0; n],
                 terminal: &vec![false; n],

@@ -102,8 +102,8 @@ pub fn learner_parity_at(
     let start = cpu.networks();
     let mut p = Parity::default();
     let pb = PixelBatch {
-        s,
-        s_next,
+        s: s.into(),
+        s_next: s_next.into(),
         a: &a,
         r: &r,
         terminal: &terminal,
