@@ -304,10 +304,9 @@ struct Work {
     rec: Vec<f32>,
     ga: Vec<f32>,
     gb: Vec<f32>,
-    /// What the group's samples keep for the dense work done once per group or minibatch, at
-    /// their index in the group: the dense layers' outer-product factors
-    /// ([`dense_weight_grads`]) and h3 unpadded.
-    kept: DenseKept,
+    /// h3 of each sample unpadded, for [`enc_dense_many`]: first h3′ of the target pass f′(s′)
+    /// (its TD target's φ′), then h3 of f(s).
+    h3_flat: Vec<f32>,
 }
 
 /// Per sample of a group: φ and ∂(d0's pre-activation) for the decoder dense layer's
@@ -323,9 +322,6 @@ struct DenseKept {
     g_dec: Vec<f32>,
     h3: Vec<f32>,
     gphi: [[f32; LATENT]; GROUP],
-    /// h3 of each sample unpadded, for [`enc_dense_many`]: first h3′ of the target pass f′(s′)
-    /// (its TD target's φ′), then h3 of f(s).
-    h3_flat: Vec<f32>,
 }
 
 impl DenseKept {
@@ -335,7 +331,6 @@ impl DenseKept {
             g_dec: vec![0.0; GROUP * BOT * HW],
             h3: vec![0.0; GROUP * BOT * HW],
             gphi: [[0.0; LATENT]; GROUP],
-            h3_flat: vec![0.0; GROUP * BOT * HW],
         }
     }
 }
@@ -394,7 +389,7 @@ impl Work {
             rec: conv::planes(3),
             ga: conv::planes(16),
             gb: conv::planes(16),
-            kept: DenseKept::new(),
+            h3_flat: vec![0.0; GROUP * BOT * HW],
         }
     }
 }
@@ -1045,6 +1040,7 @@ fn pixel_group(
     b: &PixelBatch,
     rows: Range<usize>,
     wk: &mut Work,
+    kept: &mut DenseKept,
     g: &mut [f32],
 ) -> (Vec<f32>, Vec<f32>) {
     let w = |i| ten(net, &NET_OFF, i);
@@ -1053,14 +1049,11 @@ fn pixel_group(
     //      layer for the group at once.
     for (s, i) in rows.clone().enumerate() {
         encoder_convs(simd, target, b.s_next.get(i), &mut wk.enc[0]);
-        unpad_planes(
-            &wk.enc[0].h3,
-            &mut wk.kept.h3_flat[s * BOT * HW..][..BOT * HW],
-        );
+        unpad_planes(&wk.enc[0].h3, &mut wk.h3_flat[s * BOT * HW..][..BOT * HW]);
     }
     let mut phi = [[0.0f32; LATENT]; GROUP];
     let (tw, tb) = (ten(target, &NET_OFF, t::EFW), ten(target, &NET_OFF, t::EFB));
-    enc_dense_many(simd, &wk.kept.h3_flat, tw, tb, &mut phi[..m]);
+    enc_dense_many(simd, &wk.h3_flat, tw, tb, &mut phi[..m]);
     let y: Vec<f32> = rows
         .clone()
         .enumerate()
@@ -1071,12 +1064,9 @@ fn pixel_group(
     //      and g's dense layer for the group.
     for (s, i) in rows.clone().enumerate() {
         encoder_convs(simd, net, b.s.get(i), &mut wk.enc[s]);
-        unpad_planes(
-            &wk.enc[s].h3,
-            &mut wk.kept.h3_flat[s * BOT * HW..][..BOT * HW],
-        );
+        unpad_planes(&wk.enc[s].h3, &mut wk.h3_flat[s * BOT * HW..][..BOT * HW]);
     }
-    enc_dense_many(simd, &wk.kept.h3_flat, w(t::EFW), w(t::EFB), &mut phi[..m]);
+    enc_dense_many(simd, &wk.h3_flat, w(t::EFW), w(t::EFB), &mut phi[..m]);
     for (e, p) in wk.enc.iter_mut().zip(&phi[..m]) {
         e.phi = *p;
     }
@@ -1084,7 +1074,7 @@ fn pixel_group(
 
     // ---- per sample: g's convs and V forward, the loss gradients, back through g's convs.
     let sq: Vec<f32> = (y.iter().enumerate())
-        .map(|(s, &ys)| decoder_sample(simd, net, prep, coef, ys, wk, s, g))
+        .map(|(s, &ys)| decoder_sample(simd, net, prep, coef, ys, wk, kept, s, g))
         .collect();
 
     // ---- back through g's dense layer (the group at once), then V, then φ's ReLU.
@@ -1093,7 +1083,7 @@ fn pixel_group(
     dec_dense_back_many(
         simd,
         w(t::DFW),
-        &wk.kept.g_dec,
+        &kept.g_dec,
         db,
         &mut wk.gphi[..m],
         &mut wk.gphi_lanes,
@@ -1112,8 +1102,8 @@ fn pixel_group(
                 *gk = 0.0;
             }
         }
-        wk.kept.gphi[s] = *gphi;
-        keep_blocked::<ENC_IB>(&e.h3, &mut wk.kept.h3, s);
+        kept.gphi[s] = *gphi;
+        keep_blocked::<ENC_IB>(&e.h3, &mut kept.h3, s);
     }
 
     // ---- back through f: the dense layer for the group, then e3 (8→4), e2 (16→8), e1 (3→16)
@@ -1141,6 +1131,7 @@ fn decoder_sample(
     coef: Coef,
     y_td: f32,
     wk: &mut Work,
+    kept: &mut DenseKept,
     slot: usize,
     g: &mut [f32],
 ) -> f32 {
@@ -1172,9 +1163,33 @@ fn decoder_sample(
     conv_backward(simd, D3, &prep.d3t, &wk.d2, &wk.gb, g, Some(&mut wk.ga));
     conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
     conv_backward(simd, D1, &prep.d1t, d0, &wk.gb, g, Some(&mut wk.ga));
-    wk.kept.phi[slot] = e.phi;
-    keep_blocked::<DEC_JB>(&wk.ga, &mut wk.kept.g_dec, slot);
+    kept.phi[slot] = e.phi;
+    keep_blocked::<DEC_JB>(&wk.ga, &mut kept.g_dec, slot);
     sq
+}
+
+/// A [`Work`] lent from a pool for one parallel task, returned when dropped.
+struct Scratch<'a> {
+    work: Option<Work>,
+    pool: &'a std::sync::Mutex<Vec<Work>>,
+}
+
+impl<'a> Scratch<'a> {
+    fn take(pool: &'a std::sync::Mutex<Vec<Work>>) -> Self {
+        let work = pool.lock().ok().and_then(|mut p| p.pop());
+        Self {
+            work: Some(work.unwrap_or_else(Work::new)),
+            pool,
+        }
+    }
+}
+
+impl Drop for Scratch<'_> {
+    fn drop(&mut self) {
+        if let (Some(w), Ok(mut p)) = (self.work.take(), self.pool.lock()) {
+            p.push(w);
+        }
+    }
 }
 
 /// The hand-written learner (see the module doc).
@@ -1184,8 +1199,10 @@ pub struct CpuLearner {
     pub nets: Networks,
     net_adam: Adam,
     actor_adam: Adam,
-    /// Per-group scratch: activations and gradient sums.
+    /// Scratch activations, one per concurrent gradient group (about one per thread).
     works: Vec<Work>,
+    /// Per gradient group: the dense layers' kept factors and the other gradients' sums.
+    kept: Vec<DenseKept>,
     group_grads: Vec<Vec<f32>>,
 }
 
@@ -1200,6 +1217,7 @@ impl CpuLearner {
             actor_adam: Adam::new(ACTOR_OFF[4], 4),
             nets,
             works: Vec::new(),
+            kept: Vec::new(),
             group_grads: Vec::new(),
         })
     }
@@ -1314,30 +1332,38 @@ impl CpuLearner {
             critic: 2.0 * self.cfg.lambda_critic / n as f32,
         };
         let groups = n.div_ceil(GROUP);
-        while self.works.len() < groups {
-            self.works.push(Work::new());
+        while self.kept.len() < groups {
+            self.kept.push(DenseKept::new());
             self.group_grads.push(vec![0.0; NET_OFF[22]]);
         }
         let (simd, net, target, gamma) =
             (self.simd, &self.nets.net, &self.nets.target, self.cfg.gamma);
-        let per_group: Vec<(Vec<f32>, f32)> = self.works[..groups]
+        // Scratch per concurrent task, not per group: 4 MiB each, so fewer of them stay in the
+        // cache. Which scratch a group gets changes no result (a group writes all it reads).
+        let pool = std::sync::Mutex::new(std::mem::take(&mut self.works));
+        let per_group: Vec<(Vec<f32>, f32)> = self.kept[..groups]
             .par_iter_mut()
             .zip(self.group_grads[..groups].par_iter_mut())
             .enumerate()
-            .map(|(gi, (wk, g))| {
-                // Zero the group's sums but the two dense ∂W, which `dense_weight_grads` writes
-                // for the whole minibatch from the kept factors.
-                for r in NOT_DENSE_W {
-                    g[r].fill(0.0);
-                }
-                let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
-                let (deltas, sq) =
-                    pixel_group(simd, net, target, gamma, &prep, coef, b, rows, wk, g);
-                // Σ over the group's samples in order.
-                let sq = sq.iter().fold(0.0f32, |a, s| a + s);
-                (deltas, sq)
-            })
+            .map_init(
+                || Scratch::take(&pool),
+                |wk, (gi, (kept, g))| {
+                    // Zero the group's sums but the two dense ∂W, which `dense_weight_grads` writes
+                    // for the whole minibatch from the kept factors.
+                    for r in NOT_DENSE_W {
+                        g[r].fill(0.0);
+                    }
+                    let rows = gi * GROUP..((gi + 1) * GROUP).min(n);
+                    let wk = wk.work.as_mut().expect("a scratch until dropped");
+                    let (deltas, sq) =
+                        pixel_group(simd, net, target, gamma, &prep, coef, b, rows, wk, kept, g);
+                    // Σ over the group's samples in order.
+                    let sq = sq.iter().fold(0.0f32, |a, s| a + s);
+                    (deltas, sq)
+                },
+            )
             .collect();
+        self.works = pool.into_inner().unwrap_or_else(|e| e.into_inner());
         let mut td_error = Vec::with_capacity(n);
         let mut sq = 0.0f64;
         for (d, s) in per_group {
@@ -1354,7 +1380,7 @@ impl CpuLearner {
         let (first, rest) = self.group_grads[..groups].split_at_mut(1);
         let total = &mut first[0];
         {
-            let kept: Vec<&DenseKept> = self.works[..groups].iter().map(|w| &w.kept).collect();
+            let kept: Vec<&DenseKept> = self.kept[..groups].iter().collect();
             let counts: Vec<usize> = (0..groups).map(|g| (n - g * GROUP).min(GROUP)).collect();
             let (lo, hi) = total.split_at_mut(NET_OFF[t::DFW]);
             let enc_dw = &mut lo[NET_OFF[t::EFW]..NET_OFF[t::EFW + 1]];
