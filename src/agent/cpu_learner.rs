@@ -46,6 +46,10 @@ const NOT_DENSE_W: [Range<usize>; 3] = [
     NET_OFF[t::EFW + 1]..NET_OFF[t::DFW],
     NET_OFF[t::DFW + 1]..NET_OFF[22],
 ];
+/// Samples of a gradient group whose encoder activations wait at once for their backward pass
+/// ([`pixel_group`]): the dense layers run for SUB samples at a time, reading each weight once
+/// for them, while the SUB samples' activations (about 1.1 MiB) stay near the core.
+const SUB: usize = 4;
 /// Frames per parallel task of a forward-only pass.
 const ENCODE_CHUNK: usize = 4;
 
@@ -292,10 +296,10 @@ struct Work {
     d0: Vec<Vec<f32>>,
     gh3: Vec<Vec<f32>>,
     /// V's hidden layer and δ of each sample.
-    vh: [[f32; HEAD_HIDDEN]; GROUP],
-    delta: [f32; GROUP],
+    vh: [[f32; HEAD_HIDDEN]; SUB],
+    delta: [f32; SUB],
     /// ∂φ of each sample (the decoder's part, then V's).
-    gphi: [[f32; LATENT]; GROUP],
+    gphi: [[f32; LATENT]; SUB],
     /// [`dec_dense_back_many`]'s lane sums.
     gphi_lanes: Vec<[[f32; W]; LATENT]>,
     d1: Vec<f32>,
@@ -376,13 +380,13 @@ fn unpad_planes(src: &[f32], dst: &mut [f32]) {
 impl Work {
     fn new() -> Self {
         Self {
-            enc: (0..GROUP).map(|_| EncWork::new()).collect(),
-            d0: (0..GROUP).map(|_| conv::planes(BOT)).collect(),
-            gh3: (0..GROUP).map(|_| conv::planes(BOT)).collect(),
-            vh: [[0.0; HEAD_HIDDEN]; GROUP],
-            delta: [0.0; GROUP],
-            gphi: [[0.0; LATENT]; GROUP],
-            gphi_lanes: vec![[[0.0; W]; LATENT]; GROUP],
+            enc: (0..SUB).map(|_| EncWork::new()).collect(),
+            d0: (0..SUB).map(|_| conv::planes(BOT)).collect(),
+            gh3: (0..SUB).map(|_| conv::planes(BOT)).collect(),
+            vh: [[0.0; HEAD_HIDDEN]; SUB],
+            delta: [0.0; SUB],
+            gphi: [[0.0; LATENT]; SUB],
+            gphi_lanes: vec![[[0.0; W]; LATENT]; SUB],
             d1: conv::planes(4),
             d2: conv::planes(8),
             d3: conv::planes(16),
@@ -659,6 +663,7 @@ per_level! {
     fn dec_dense_back_many(
         dfw: &[f32],
         g_dec: &[f32],
+        s0: usize,
         db: &mut [f32],
         gphi: &mut [[f32; LATENT]],
         lanes: &mut [[[f32; W]; LATENT]],
@@ -669,13 +674,14 @@ per_level! {
 fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
     dfw: &[f32],
     g_dec: &[f32],
+    s0: usize,
     db: &mut [f32],
     gphi: &mut [[f32; LATENT]],
     lanes: &mut [[[f32; W]; LATENT]],
 ) {
     let m = gphi.len();
-    assert!(m <= GROUP && lanes.len() >= m);
-    for s in 0..m {
+    assert!(s0 + m <= GROUP && lanes.len() >= m);
+    for s in s0..s0 + m {
         for j in (0..BOT * HW).step_by(DEC_JB) {
             let g = &g_dec[blocked::<DEC_JB>(j, s)..][..DEC_JB];
             for (b, g) in db[j..j + DEC_JB].iter_mut().zip(g) {
@@ -686,7 +692,7 @@ fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
     #[cfg(target_arch = "x86_64")]
     let done = if LANES == 8 {
         // SAFETY: as in `enc_dense_many_impl`.
-        unsafe { dense_avx2::dec_dense_back_lanes(dfw, g_dec, m, lanes) };
+        unsafe { dense_avx2::dec_dense_back_lanes(dfw, g_dec, s0, m, lanes) };
         true
     } else {
         false
@@ -694,7 +700,7 @@ fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
     #[cfg(not(target_arch = "x86_64"))]
     let done = false;
     if !done {
-        dec_dense_back_lanes::<FMA>(dfw, g_dec, m, lanes);
+        dec_dense_back_lanes::<FMA>(dfw, g_dec, s0, m, lanes);
     }
     for (gp, l) in gphi.iter_mut().zip(lanes.iter()) {
         for k in 0..LATENT {
@@ -703,12 +709,13 @@ fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
     }
 }
 
-/// `lanes[s][k][x] = Σ_rows W[k, row·W + x]·g_s[row·W + x]`, the rows in order from 0, for the
-/// first `m` samples.
+/// `lanes[s][k][x] = Σ_rows W[k, row·W + x]·g_{s0+s}[row·W + x]`, the rows in order from 0, for
+/// `s < m`.
 #[inline(always)]
 fn dec_dense_back_lanes<const FMA: bool>(
     dfw: &[f32],
     g_dec: &[f32],
+    s0: usize,
     m: usize,
     lanes: &mut [[[f32; W]; LATENT]],
 ) {
@@ -720,7 +727,7 @@ fn dec_dense_back_lanes<const FMA: bool>(
             let mut row = [0.0f32; W];
             if s < m {
                 for (x0, seg) in row.chunks_exact_mut(DEC_JB).enumerate() {
-                    let i = blocked::<DEC_JB>(j0 + x0 * DEC_JB, s);
+                    let i = blocked::<DEC_JB>(j0 + x0 * DEC_JB, s0 + s);
                     seg.copy_from_slice(&g_dec[i..i + DEC_JB]);
                 }
             }
@@ -1043,7 +1050,6 @@ fn pixel_group(
     kept: &mut DenseKept,
     g: &mut [f32],
 ) -> (Vec<f32>, Vec<f32>) {
-    let w = |i| ten(net, &NET_OFF, i);
     let m = rows.len();
     // ---- y = r + γ(1 − done)·V′(f′(s′)): the convs sample by sample in one scratch, the dense
     //      layer for the group at once.
@@ -1057,72 +1063,125 @@ fn pixel_group(
     let y: Vec<f32> = rows
         .clone()
         .enumerate()
-        .map(|(s, i)| td_target(target, gamma, &phi[s], b.r[i], b.terminal[i], &mut wk.vh[s]))
+        .map(|(s, i)| td_target(target, gamma, &phi[s], b.r[i], b.terminal[i], &mut wk.vh[0]))
         .collect();
 
-    // ---- forward through f: the convs per sample (their activations kept), the dense layer
-    //      and g's dense layer for the group.
-    for (s, i) in rows.clone().enumerate() {
-        encoder_convs(simd, net, b.s.get(i), &mut wk.enc[s]);
-        unpad_planes(&wk.enc[s].h3, &mut wk.h3_flat[s * BOT * HW..][..BOT * HW]);
+    // ---- The rest SUB samples at a time: each one's encoder activations wait in a slot for
+    //      its backward pass, and the dense layers run for the SUB samples at once.
+    let mut deltas = Vec::with_capacity(m);
+    let mut sq = Vec::with_capacity(m);
+    for s0 in (0..m).step_by(SUB) {
+        let ms = (m - s0).min(SUB);
+        let first = rows.start + s0;
+        sub_group(
+            simd,
+            net,
+            prep,
+            coef,
+            b,
+            first,
+            s0,
+            &y[s0..s0 + ms],
+            wk,
+            kept,
+            g,
+            &mut sq,
+        );
+        deltas.extend_from_slice(&wk.delta[..ms]);
     }
-    enc_dense_many(simd, &wk.h3_flat, w(t::EFW), w(t::EFB), &mut phi[..m]);
-    for (e, p) in wk.enc.iter_mut().zip(&phi[..m]) {
+    (deltas, sq)
+}
+
+/// Samples `first ..` of `b` (y their TD targets), at `s0 ..` of their gradient group, for
+/// [`pixel_group`]; pushes each one's Σ (rec − s)² to `sq` and leaves its δ in `wk.delta`.
+#[allow(clippy::too_many_arguments)]
+fn sub_group(
+    simd: Simd,
+    net: &[f32],
+    prep: &Prepared,
+    coef: Coef,
+    b: &PixelBatch,
+    first: usize,
+    s0: usize,
+    y: &[f32],
+    wk: &mut Work,
+    kept: &mut DenseKept,
+    g: &mut [f32],
+    sq: &mut Vec<f32>,
+) {
+    let w = |i| ten(net, &NET_OFF, i);
+    let ms = y.len();
+    // ---- forward through f: the convs per sample, the dense layer and g's for all at once.
+    for ls in 0..ms {
+        encoder_convs(simd, net, b.s.get(first + ls), &mut wk.enc[ls]);
+        unpad_planes(&wk.enc[ls].h3, &mut wk.h3_flat[ls * BOT * HW..][..BOT * HW]);
+    }
+    let mut phi = [[0.0f32; LATENT]; SUB];
+    enc_dense_many(simd, &wk.h3_flat, w(t::EFW), w(t::EFB), &mut phi[..ms]);
+    for (e, p) in wk.enc.iter_mut().zip(&phi[..ms]) {
         e.phi = *p;
     }
-    dec_dense_many(simd, &phi[..m], w(t::DFW), w(t::DFB), &mut wk.d0[..m]);
+    dec_dense_many(simd, &phi[..ms], w(t::DFW), w(t::DFB), &mut wk.d0[..ms]);
 
     // ---- per sample: g's convs and V forward, the loss gradients, back through g's convs.
-    let sq: Vec<f32> = (y.iter().enumerate())
-        .map(|(s, &ys)| decoder_sample(simd, net, prep, coef, ys, wk, kept, s, g))
-        .collect();
+    for (ls, &ys) in y.iter().enumerate() {
+        sq.push(decoder_sample(
+            simd,
+            net,
+            prep,
+            coef,
+            ys,
+            wk,
+            kept,
+            ls,
+            s0 + ls,
+            g,
+        ));
+    }
 
-    // ---- back through g's dense layer (the group at once), then V, then φ's ReLU.
-    wk.gphi = [[0.0; LATENT]; GROUP];
+    // ---- back through g's dense layer (all at once), then V, then φ's ReLU.
+    wk.gphi = [[0.0; LATENT]; SUB];
     let (_, db) = grad_of(g, t::DFW);
     dec_dense_back_many(
         simd,
         w(t::DFW),
         &kept.g_dec,
+        s0,
         db,
-        &mut wk.gphi[..m],
+        &mut wk.gphi[..ms],
         &mut wk.gphi_lanes,
     );
-    let mut deltas = Vec::with_capacity(m);
-    for (s, i) in rows.enumerate() {
-        let delta = wk.delta[s];
-        deltas.push(delta);
+    for ls in 0..ms {
         // ∂V = −coef·w·δ.
-        let gv = -coef.critic * b.weight[i] * delta;
+        let gv = -coef.critic * b.weight[first + ls] * wk.delta[ls];
         let gc = &mut g[CRITIC_BASE..CRITIC_BASE + CRITIC_LEN];
-        let (e, gphi) = (&wk.enc[s], &mut wk.gphi[s]);
-        critic_head_back(net, &e.phi, &wk.vh[s], gv, gc, Some(gphi));
+        let (e, gphi) = (&wk.enc[ls], &mut wk.gphi[ls]);
+        critic_head_back(net, &e.phi, &wk.vh[ls], gv, gc, Some(gphi));
         for (gk, &pk) in gphi.iter_mut().zip(&e.phi) {
             if pk <= 0.0 {
                 *gk = 0.0;
             }
         }
-        kept.gphi[s] = *gphi;
-        keep_blocked::<ENC_IB>(&e.h3, &mut kept.h3, s);
+        kept.gphi[s0 + ls] = *gphi;
+        keep_blocked::<ENC_IB>(&e.h3, &mut kept.h3, s0 + ls);
     }
 
-    // ---- back through f: the dense layer for the group, then e3 (8→4), e2 (16→8), e1 (3→16)
-    //      per sample.
+    // ---- back through f: the dense layer for all, then e3 (8→4), e2 (16→8), e1 (3→16) per
+    //      sample.
     let (_, db) = grad_of(g, t::EFW);
-    let (enc, gh3) = (&wk.enc[..m], &mut wk.gh3[..m]);
-    enc_dense_back_many(simd, enc, &prep.eft, &wk.gphi[..m], db, gh3);
+    let (enc, gh3) = (&wk.enc[..ms], &mut wk.gh3[..ms]);
+    enc_dense_back_many(simd, enc, &prep.eft, &wk.gphi[..ms], db, gh3);
     for (e, gh3) in enc.iter().zip(gh3.iter()) {
         conv_backward(simd, E3, &prep.e3t, &e.h2, gh3, g, Some(&mut wk.ga));
         conv_backward(simd, E2, &prep.e2t, &e.h1, &wk.ga, g, Some(&mut wk.gb));
         conv_backward(simd, E1, &[], &e.x, &wk.gb, g, None);
     }
-    (deltas, sq)
 }
 
-/// g's convs (d1..d4) and V on sample `slot` of a group (its d0 and φ ready), the sigmoid
-/// output's loss gradient, and the backward pass through g's convs down to ∂(d0's
-/// pre-activation), kept for the dense layer; δ and V's hidden layer into the slot. Returns
-/// Σ (rec − s)².
+/// g's convs (d1..d4) and V on the sample in scratch slot `slot` (its d0 and φ ready), the
+/// sigmoid output's loss gradient, and the backward pass through g's convs down to ∂(d0's
+/// pre-activation), kept at `ks`, the sample's index in its group, for the dense layer; δ and
+/// V's hidden layer into the slot. Returns Σ (rec − s)².
 #[allow(clippy::too_many_arguments)]
 fn decoder_sample(
     simd: Simd,
@@ -1133,6 +1192,7 @@ fn decoder_sample(
     wk: &mut Work,
     kept: &mut DenseKept,
     slot: usize,
+    ks: usize,
     g: &mut [f32],
 ) -> f32 {
     let (d0, e) = (&wk.d0[slot], &wk.enc[slot]);
@@ -1163,8 +1223,8 @@ fn decoder_sample(
     conv_backward(simd, D3, &prep.d3t, &wk.d2, &wk.gb, g, Some(&mut wk.ga));
     conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
     conv_backward(simd, D1, &prep.d1t, d0, &wk.gb, g, Some(&mut wk.ga));
-    kept.phi[slot] = e.phi;
-    keep_blocked::<DEC_JB>(&wk.ga, &mut kept.g_dec, slot);
+    kept.phi[ks] = e.phi;
+    keep_blocked::<DEC_JB>(&wk.ga, &mut kept.g_dec, ks);
     sq
 }
 
@@ -1643,8 +1703,23 @@ mod tests {
             let (mut db_w, mut db_g) = (vec![0.5f32; BOT * HW], vec![0.5f32; BOT * HW]);
             let (mut gw, mut gg) = (phis[..m].to_vec(), phis[..m].to_vec());
             let mut lanes = vec![[[0.0f32; W]; LATENT]; GROUP];
-            dec_dense_back_many_impl::<true, 16>(&w, &g_dec, &mut db_w, &mut gw, &mut lanes);
-            dec_dense_back_many(Simd::Avx2, &w, &g_dec, &mut db_g, &mut gg, &mut lanes);
+            dec_dense_back_many_impl::<true, 16>(
+                &w,
+                &g_dec,
+                GROUP - m,
+                &mut db_w,
+                &mut gw,
+                &mut lanes,
+            );
+            dec_dense_back_many(
+                Simd::Avx2,
+                &w,
+                &g_dec,
+                GROUP - m,
+                &mut db_g,
+                &mut gg,
+                &mut lanes,
+            );
             assert!(
                 bits(gw.as_flattened()) == bits(gg.as_flattened()),
                 "{}",

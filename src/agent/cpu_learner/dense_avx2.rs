@@ -252,7 +252,8 @@ unsafe fn store4(out: &mut [[f32; 32]; 2], sums: [[__m256; 4]; 2], two: bool) {
 }
 
 /// [`super::dec_dense_back_many`]'s lane sums:
-/// `lanes[s][k][x] = Σ_rows W[k, row·W + x]·g_s[row·W + x]`, rows in order from 0 (g [`blocked`] by [`DEC_JB`]); 2 rows of W × 2 samples × 16
+/// `lanes[s][k][x] = Σ_rows W[k, row·W + x]·g_{first+s}[row·W + x]`, rows in order from 0 (g
+/// [`blocked`] by [`DEC_JB`]); 2 rows of W × 2 samples × 16
 /// lanes (8 registers) per pass over the rows.
 ///
 /// # Safety
@@ -261,11 +262,12 @@ unsafe fn store4(out: &mut [[f32; 32]; 2], sums: [[__m256; 4]; 2], two: bool) {
 pub(super) unsafe fn dec_dense_back_lanes(
     dfw: &[f32],
     g_dec: &[f32],
+    first: usize,
     m: usize,
     lanes: &mut [[[f32; W]; LATENT]],
 ) {
     assert!(dfw.len() >= LATENT * BOT * HW && lanes.len() >= m);
-    assert!(g_dec.len() >= blocked::<DEC_JB>(BOT * HW - DEC_JB, m.max(1) - 1) + DEC_JB);
+    assert!(g_dec.len() >= blocked::<DEC_JB>(BOT * HW - DEC_JB, (first + m).max(1) - 1) + DEC_JB);
     const { assert!(DEC_JB == 16 && W.is_multiple_of(DEC_JB)) };
     for k0 in (0..LATENT).step_by(2) {
         pairs(m, |s0, two| {
@@ -282,7 +284,9 @@ pub(super) unsafe fn dec_dense_back_lanes(
                             [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))]
                         });
                         for s in 0..2 {
-                            let p = g_dec.as_ptr().add(blocked::<DEC_JB>(j, s0 + s.min(ns - 1)));
+                            let p = g_dec
+                                .as_ptr()
+                                .add(blocked::<DEC_JB>(j, first + s0 + s.min(ns - 1)));
                             let g = [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))];
                             for kk in 0..2 {
                                 for h in 0..2 {
