@@ -6,14 +6,15 @@
 //!
 //! - the convolutions are [`super::conv`]'s row kernels, compiled for the CPU's [`Simd`] level;
 //! - samples are split into fixed groups of [`GROUP`] ([`pixel_group`]): the convs run sample by
-//!   sample, what reads a 512 KiB dense weight once per group (the encoder's and decoder's dense
-//!   layers and their backward passes, the target pass's dense layer; with AVX2 several
-//!   samples' sums share each weight load, `dense_avx2`), both dense layers' ∂W once per
-//!   minibatch ([`dense_weight_grads`]). Every parameter's gradient sums its samples in order,
+//!   sample, what reads a 512 KiB dense weight once per [`SUB`] samples (the encoder's and
+//!   decoder's dense layers and their backward passes; the target pass's dense layer once per
+//!   group; with AVX2 several samples' sums share each weight load, `dense_avx2`), both dense
+//!   layers' ∂W once per minibatch ([`dense_weight_grads`]); scratch activations are lent per
+//!   concurrent task, so the working set stays near the cores. Every parameter's gradient sums its samples in order,
 //!   so the bits are those of a loop over whole samples;
-//! - each group accumulates its own gradients, summed in group order; the dense ∂W, Adam and
-//!   the Polyak update are split over threads element by element: the result does not depend
-//!   on the number of threads.
+//! - each group accumulates its own gradients, summed in group order; the dense ∂W and Adam are
+//!   split over threads element by element: the result does not depend on the number of
+//!   threads.
 //!
 //! Parameters are one flat `Vec<f32>` per network, tensor after tensor in burn's visit order and
 //! layout ([`NET_SIZES`], [`ACTOR_SIZES`]): conv weights `[c_out, c_in, 3, 3]`, dense weights
@@ -255,7 +256,7 @@ impl Adam {
     }
 }
 
-/// Elements per parallel task of the element-wise parameter updates (Adam, Polyak).
+/// Elements per parallel task of Adam's element-wise update.
 const PAR_CHUNK: usize = 1 << 14;
 
 /// Everything the CPU learner knows (checkpoints).
@@ -1549,16 +1550,12 @@ impl CpuLearner {
     /// θ′ ← τθ + (1−τ)θ′ for the whole target copy (g′ too, as burn's id-matched update does;
     /// only f′ and V′ are ever read).
     pub fn update_target(&mut self) {
+        // One thread: split over two, `bench learner`'s latent step (this and a critic update)
+        // took 96-130 µs against 85-90.
         let tau = self.cfg.tau;
-        self.nets
-            .target
-            .par_chunks_mut(PAR_CHUNK)
-            .zip(self.nets.net.par_chunks(PAR_CHUNK))
-            .for_each(|(t, o)| {
-                for (t, o) in t.iter_mut().zip(o) {
-                    *t = *t * (1.0 - tau) + *o * tau;
-                }
-            });
+        for (t, o) in self.nets.target.iter_mut().zip(&self.nets.net) {
+            *t = *t * (1.0 - tau) + *o * tau;
+        }
     }
 }
 
