@@ -870,25 +870,43 @@ fn dec_dense_weight_tile_impl<const FMA: bool>(
     for jb in (0..DEC_TILE).step_by(JB) {
         let j = j0 + jb;
         for k0 in (0..LATENT).step_by(KB) {
-            let mut total = [[0.0f32; JB]; KB];
-            for (gi, (kg, &m)) in kept.iter().zip(counts).enumerate() {
-                let mut acc = [[0.0f32; JB]; KB];
-                for s in 0..m {
-                    let gs: &[f32; JB] = kg.g_dec[blocked::<JB>(j, s)..][..JB].try_into().unwrap();
-                    let p: &[f32; KB] = kg.phi[s][k0..k0 + KB].try_into().unwrap();
-                    for kk in 0..KB {
-                        for x in 0..JB {
-                            acc[kk][x] = madd::<FMA>(p[kk], gs[x], acc[kk][x]);
-                        }
-                    }
-                }
-                add_group_sums(gi, &mut total, &acc);
-            }
+            let total = group_outer_sums::<FMA, KB, JB>(
+                kept,
+                counts,
+                |kg, s| kg.phi[s][k0..k0 + KB].try_into().unwrap(),
+                |kg, s| kg.g_dec[blocked::<JB>(j, s)..][..JB].try_into().unwrap(),
+            );
             for (kk, t) in total.iter().enumerate() {
                 segs[k0 + kk][jb..jb + JB].copy_from_slice(t);
             }
         }
     }
+}
+
+/// `total[i][l] = Σ_groups Σ_s a_s[i]·v_s[l]` over the groups in order and each group's
+/// `counts[g]` samples in order from 0 (one multiply-add per term): the sum of per-group
+/// tensors of [`dense_weight_grads`]. `a(kept, s)` and `v(kept, s)` give sample s's factors.
+#[inline(always)]
+fn group_outer_sums<const FMA: bool, const A: usize, const L: usize>(
+    kept: &[&DenseKept],
+    counts: &[usize],
+    a: impl Fn(&DenseKept, usize) -> [f32; A],
+    v: impl Fn(&DenseKept, usize) -> [f32; L],
+) -> [[f32; L]; A] {
+    let mut total = [[0.0f32; L]; A];
+    for (gi, (kg, &m)) in kept.iter().zip(counts).enumerate() {
+        let mut acc = [[0.0f32; L]; A];
+        for s in 0..m {
+            let (a, v) = (a(kg, s), v(kg, s));
+            for i in 0..A {
+                for l in 0..L {
+                    acc[i][l] = madd::<FMA>(a[i], v[l], acc[i][l]);
+                }
+            }
+        }
+        add_group_sums(gi, &mut total, &acc);
+    }
+    total
 }
 
 /// `total = acc` for the first group, `total += acc` after it: the per-group tensors' sum in
@@ -928,26 +946,18 @@ fn enc_dense_weight_tile_impl<const FMA: bool>(
     out: &mut [f32],
 ) {
     // Blocks of 8 rows × 8 columns, summed as [column][row] (8 sums in registers, each h3
-    // segment loaded once for the 8 columns), written transposed.
+    // segment loaded once for the 8 columns), written transposed. (∂φ·h3 is h3·∂φ to the bit.)
     const IB: usize = ENC_IB;
     const KB: usize = 8;
     for ib in (0..out.len() / LATENT).step_by(IB) {
         let i = i0 + ib;
         for k0 in (0..LATENT).step_by(KB) {
-            let mut total = [[0.0f32; IB]; KB];
-            for (gi, (kg, &m)) in kept.iter().zip(counts).enumerate() {
-                let mut acc = [[0.0f32; IB]; KB];
-                for s in 0..m {
-                    let h: &[f32; IB] = kg.h3[blocked::<IB>(i, s)..][..IB].try_into().unwrap();
-                    let gp: &[f32; KB] = kg.gphi[s][k0..k0 + KB].try_into().unwrap();
-                    for kk in 0..KB {
-                        for l in 0..IB {
-                            acc[kk][l] = madd::<FMA>(h[l], gp[kk], acc[kk][l]);
-                        }
-                    }
-                }
-                add_group_sums(gi, &mut total, &acc);
-            }
+            let total = group_outer_sums::<FMA, KB, IB>(
+                kept,
+                counts,
+                |kg, s| kg.gphi[s][k0..k0 + KB].try_into().unwrap(),
+                |kg, s| kg.h3[blocked::<IB>(i, s)..][..IB].try_into().unwrap(),
+            );
             for (kk, t) in total.iter().enumerate() {
                 for (l, &v) in t.iter().enumerate() {
                     out[(ib + l) * LATENT + k0 + kk] = v;
