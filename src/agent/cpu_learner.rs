@@ -1666,6 +1666,7 @@ mod tests {
     fn the_avx2_dense_kernels_give_the_bits_of_the_plain_loops() {
         use rand::{Rng, SeedableRng};
         if !Simd::Avx2.supported() {
+            eprintln!("skipped: this CPU has no AVX2, so there is no AVX2 kernel to compare");
             return;
         }
         let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
