@@ -309,15 +309,23 @@ const LEARNER_WINDOWS: usize = 5;
 /// the same two lines follow for burn's `flex` backend (`learner-ae-burn-flex`, ...) with the
 /// hand-written learner's speed-up over it, measured in the same run. Each line also has the
 /// ms per update of each of [`LEARNER_WINDOWS`] equal windows, and the fastest of them.
+///
+/// With `pool` > 0 every Eq. 5 update draws its s and s′ (uniformly, sliced in place as `train`
+/// does) from a buffer of `pool` frames, as large as a replay buffer, instead of using the same
+/// `batch` frames each time: what the update costs when its frames come from memory that the
+/// cache does not hold.
 pub fn learner(
     scene: &SceneSpec,
     device: &crate::gpu::ComputeDevice,
     batch: usize,
     seconds: f64,
     seed: u64,
+    pool: usize,
 ) -> anyhow::Result<Vec<serde_json::Value>> {
-    use crate::agent::cacla::{CaclaConfig, LatentBatch, PixelBatch};
+    use crate::agent::cacla::{CaclaConfig, Frames, LatentBatch, PixelBatch};
     use crate::agent::learner::{Learner, LearnerBackend};
+    use crate::render::FRAME_LEN;
+    use rand::{Rng, SeedableRng};
     let threads = crate::sim::threads_or_all(0);
     let (env, _) = warmed_env(scene, batch, threads, seed, 3)?;
     let mut frames = Vec::new();
@@ -335,13 +343,20 @@ pub fn learner(
         vec![false; batch],
         vec![1.0f32; batch],
     );
-    let pb = PixelBatch {
-        s: (&frames).into(),
-        s_next: (&frames).into(),
-        a: &a,
-        r: &r,
-        terminal: &t,
-        weight: &w,
+    // The pool: the rendered frames over and over (the update's speed does not depend on the
+    // pixels' values, only on where they are).
+    let pool_frames: Vec<u8> = (0..pool)
+        .flat_map(|i| {
+            frames[(i % batch) * FRAME_LEN..][..FRAME_LEN]
+                .iter()
+                .copied()
+        })
+        .collect();
+    let mut draw = rand_pcg::Pcg64::seed_from_u64(seed ^ 0x9001);
+    let mut drawn = |k: usize| -> Vec<&[u8]> {
+        (0..k)
+            .map(|_| &pool_frames[draw.random_range(0..pool) * FRAME_LEN..][..FRAME_LEN])
+            .collect()
     };
     let flop = crate::agent::cpu_learner::pixel_update_flop(batch);
     let mut lines: Vec<serde_json::Value> = Vec::new();
@@ -357,9 +372,26 @@ pub fn learner(
             weight: &w,
         };
         for (name, ae) in [("learner-ae", true), ("learner-latent", false)] {
-            let step = |l: &mut Learner| -> anyhow::Result<()> {
+            let mut step = |l: &mut Learner| -> anyhow::Result<()> {
                 if ae {
-                    l.pixel_update(&pb)?;
+                    let (s, s_next) = if pool > 0 {
+                        (drawn(batch), drawn(batch))
+                    } else {
+                        (Vec::new(), Vec::new())
+                    };
+                    let (s, s_next) = if pool > 0 {
+                        (Frames::Each(&s), Frames::Each(&s_next))
+                    } else {
+                        (Frames::Packed(&frames), Frames::Packed(&frames))
+                    };
+                    l.pixel_update(&PixelBatch {
+                        s,
+                        s_next,
+                        a: &a,
+                        r: &r,
+                        terminal: &t,
+                        weight: &w,
+                    })?;
                 } else {
                     l.latent_update(&lb)?;
                 }
@@ -393,6 +425,7 @@ pub fn learner(
                 "ms_per_update": secs / n as f64 * 1e3,
                 "ms_per_update_windows": windows,
                 "ms_per_update_fastest_window": fastest,
+                "frame_pool": pool,
             });
             if ae {
                 line["gflop_per_update"] = json!(flop / 1e9);

@@ -272,6 +272,10 @@ enum Cmd {
         /// Queries per batched evaluation (`local-models`).
         #[arg(long, default_value_t = 4096)]
         batch: usize,
+        /// `learner`: draw each Eq. 5 minibatch from a buffer of N frames (a replay buffer's
+        /// size, e.g. 60000) instead of the same 64 frames every update.
+        #[arg(long, default_value_t = 0)]
+        frame_pool: usize,
         /// `train`: measure from the checkpoint of the run in DIR (its buffers, ITM, local
         /// models and networks, on its scene.toml and config) instead of after a fill.
         #[arg(long)]
@@ -748,6 +752,7 @@ fn main() -> Result<()> {
             json,
             nodes,
             batch,
+            frame_pool,
             from,
             schedule,
             device,
@@ -795,10 +800,12 @@ fn main() -> Result<()> {
                         ],
                     },
                     BenchKind::Itm => vec![wmb::itm_nearest(nodes, seconds, seed)],
-                    BenchKind::Learner => lagrasp::bench::learner(&scene, &dev, 64, seconds, seed)?
-                        .into_iter()
-                        .map(Ok)
-                        .collect(),
+                    BenchKind::Learner => {
+                        lagrasp::bench::learner(&scene, &dev, 64, seconds, seed, frame_pool)?
+                            .into_iter()
+                            .map(Ok)
+                            .collect()
+                    }
                     BenchKind::Train => {
                         let cfg = lagrasp::config::TrainConfig {
                             envs,
