@@ -18,17 +18,17 @@ b=$2
 shift 2
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-args_for() { # $1: a private directory for --from
-    local out=() from=
-    while [ $# -gt 1 ]; do
-        if [ "$2" = --from ]; then
-            from=$3
-            mkdir -p "$1/from"
-            cp -r "$from" "$1/from/run"
-            out+=(--from "$1/from/run")
+args_for() { # $1: a private directory for --from, then the bench arguments
+    local dir=$1 out=()
+    shift
+    while [ $# -gt 0 ]; do
+        if [ "$1" = --from ] && [ $# -gt 1 ]; then
+            mkdir -p "$dir/from"
+            cp -r "$2" "$dir/from/run"
+            out+=(--from "$dir/from/run")
             shift 2
         else
-            out+=("$2")
+            out+=("$1")
             shift
         fi
     done
