@@ -374,15 +374,10 @@ pub fn learner(
         for (name, ae) in [("learner-ae", true), ("learner-latent", false)] {
             let mut step = |l: &mut Learner| -> anyhow::Result<()> {
                 if ae {
-                    let (s, s_next) = if pool > 0 {
-                        (drawn(batch), drawn(batch))
-                    } else {
-                        (Vec::new(), Vec::new())
-                    };
-                    let (s, s_next) = if pool > 0 {
-                        (Frames::Each(&s), Frames::Each(&s_next))
-                    } else {
-                        (Frames::Packed(&frames), Frames::Packed(&frames))
+                    let each = (pool > 0).then(|| (drawn(batch), drawn(batch)));
+                    let (s, s_next) = match &each {
+                        Some((s, s_next)) => (Frames::Each(s), Frames::Each(s_next)),
+                        None => (Frames::Packed(&frames), Frames::Packed(&frames)),
                     };
                     l.pixel_update(&PixelBatch {
                         s,

@@ -10,8 +10,8 @@
 //!   decoder's dense layers and their backward passes; the target pass's dense layer once per
 //!   group; with AVX2 several samples' sums share each weight load, `dense_avx2`), both dense
 //!   layers' ∂W once per minibatch ([`dense_weight_grads`]); scratch activations are lent per
-//!   concurrent task, so the working set stays near the cores. Every parameter's gradient sums its samples in order,
-//!   so the bits are those of a loop over whole samples;
+//!   concurrent task, so the working set stays near the cores. Every parameter's gradient sums
+//!   its samples in order, so the bits are those of a loop over whole samples;
 //! - each group accumulates its own gradients, summed in group order; the dense ∂W and Adam are
 //!   split over threads element by element: the result does not depend on the number of
 //!   threads.
@@ -288,10 +288,10 @@ impl EncWork {
     }
 }
 
-/// One gradient group's activations and gradient planes. Each sample's encoder activations,
-/// d0 and ∂h3 wait in their slot for the layers that run once per group (the dense ones, which
-/// read their 512 KiB weight once for the group); the decoder's planes serve one sample at a
-/// time.
+/// Scratch activations and gradient planes of one running task (a gradient group at a time,
+/// [`pixel_group`]). The encoder activations, d0 and ∂h3 of [`SUB`] samples wait in their slots
+/// for the dense layers, which read their 512 KiB weight once for the SUB samples; the
+/// decoder's planes serve one sample at a time.
 struct Work {
     enc: Vec<EncWork>,
     d0: Vec<Vec<f32>>,
@@ -315,13 +315,12 @@ struct Work {
 }
 
 /// Per sample of a group: φ and ∂(d0's pre-activation) for the decoder dense layer's
-/// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k;
-/// and h3 unpadded.
-/// g and h3 are stored [`blocked`] (the group's samples side by side per block of elements),
-/// `h3_flat` unpadded (`(c·H + y)·W + x`), sample after sample. [`dense_weight_grads`] sums the
-/// products once per minibatch, each ∂W element seeing the multiply-adds of a per-sample update
-/// in the same order, while the two 512 KiB ∂W tensors are written once per update instead of
-/// read and written once per sample.
+/// ∂W[k, j] += φ_k·g_j; h3 and ∂φ (through φ's ReLU) for the encoder's ∂W[i, k] += h3_i·∂φ_k.
+/// g and h3 are stored [`blocked`] (the group's samples side by side per block of elements).
+/// It outlives the group's task: [`dense_weight_grads`] sums the products once per minibatch,
+/// each ∂W element seeing the multiply-adds of a per-sample update in the same order, while the
+/// two 512 KiB ∂W tensors are written once per update instead of read and written once per
+/// sample.
 struct DenseKept {
     phi: [[f32; LATENT]; GROUP],
     g_dec: Vec<f32>,
@@ -1409,8 +1408,8 @@ impl CpuLearner {
         }
         let (simd, net, target, gamma) =
             (self.simd, &self.nets.net, &self.nets.target, self.cfg.gamma);
-        // Scratch per concurrent task, not per group: 4 MiB each, so fewer of them stay in the
-        // cache. Which scratch a group gets changes no result (a group writes all it reads).
+        // Scratch per concurrent task, not per group: about 2 MiB each, so fewer of them stay in
+        // the cache. Which scratch a group gets changes no result (a group writes all it reads).
         let pool = std::sync::Mutex::new(std::mem::take(&mut self.works));
         let per_group: Vec<(Vec<f32>, f32)> = self.kept[..groups]
             .par_iter_mut()

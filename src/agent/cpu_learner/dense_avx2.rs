@@ -1,11 +1,11 @@
 //! AVX2 copies of the CPU learner's dense layers for a gradient group (issue 22).
-#![allow(clippy::needless_range_loop)] // s, k, v and h name samples, rows, registers and halves
 //!
 //! Each computes what its portable twin in [`super`] computes, bit for bit: every output sums the
 //! same products in the same order (a fused multiply-add per term), only more sums run side by
 //! side. The twins' loops keep one chain of 8192 dependent multiply-adds per φ register (the
 //! encoder's dense layer) or leave their sums in memory; here several samples' chains share
 //! each weight load in registers. `super::tests` holds each to its twin's bits.
+#![allow(clippy::needless_range_loop)] // s, k, v and h name samples, rows, registers and halves
 
 use std::arch::x86_64::{
     __m256, _mm256_and_ps, _mm256_broadcast_ss, _mm256_cmp_ps, _mm256_fmadd_ps, _mm256_loadu_ps,
@@ -14,33 +14,6 @@ use std::arch::x86_64::{
 
 use super::{blocked, EncWork, BOT, DEC_JB, HW, LATENT};
 use crate::agent::conv::{at, H, PLANE, W};
-
-/// Runs `f::<NS>(s0)` over samples `0..m` in blocks of at most 4 (then 2, then 1).
-macro_rules! sample_blocks {
-    ($m:expr, |$s0:ident, $ns:ident| $body:expr) => {{
-        let m = $m;
-        let mut $s0 = 0;
-        while $s0 < m {
-            match m - $s0 {
-                1 => {
-                    const $ns: usize = 1;
-                    $body;
-                    $s0 += 1;
-                }
-                2 | 3 => {
-                    const $ns: usize = 2;
-                    $body;
-                    $s0 += 2;
-                }
-                _ => {
-                    const $ns: usize = 4;
-                    $body;
-                    $s0 += 4;
-                }
-            }
-        }
-    }};
-}
 
 /// [`super::enc_dense_many`]: φ_s = relu(b + Σ_i h3_s[i]·W[i, :]), i in order, for every
 /// `s < phi.len()`; 4 samples' 16 sums (8 registers) per pass over W.
@@ -57,13 +30,24 @@ pub(super) unsafe fn enc_dense_many(
     assert!(
         h3s.len() >= phi.len() * BOT * HW && fw.len() >= BOT * HW * LATENT && fb.len() >= LATENT
     );
-    sample_blocks!(phi.len(), |s0, NS| {
-        // SAFETY: the assert; samples s0 .. s0 + NS <= phi.len().
-        unsafe { enc_block::<NS>(h3s, fw, fb, &mut phi[s0..s0 + NS], s0) }
-    });
+    // Blocks of 4 samples, then 2, then 1.
+    let mut s0 = 0;
+    while s0 < phi.len() {
+        let left = phi.len() - s0;
+        // SAFETY: the assert; each block's samples end at most at phi.len().
+        s0 += unsafe {
+            if left >= 4 {
+                enc_block::<4>(h3s, fw, fb, &mut phi[s0..s0 + 4], s0)
+            } else if left >= 2 {
+                enc_block::<2>(h3s, fw, fb, &mut phi[s0..s0 + 2], s0)
+            } else {
+                enc_block::<1>(h3s, fw, fb, &mut phi[s0..s0 + 1], s0)
+            }
+        };
+    }
 }
 
-/// Samples `s0 .. s0 + NS` of [`enc_dense_many`] (`phi` holds their rows).
+/// Samples `s0 .. s0 + NS` of [`enc_dense_many`] (`phi` holds their rows); returns NS.
 ///
 /// # Safety
 /// `h3s` must hold the samples, `fw` and `fb` the layer, and the CPU have AVX2 and FMA.
@@ -74,7 +58,7 @@ unsafe fn enc_block<const NS: usize>(
     fb: &[f32],
     phi: &mut [[f32; LATENT]],
     s0: usize,
-) {
+) -> usize {
     // SAFETY (every load below): i < BOT·HW, so W's row i (16 floats) lies in `fw` and element i
     // of sample s0 + s < its length in `h3s` (the caller's contract); fb has 16 floats.
     unsafe {
@@ -103,6 +87,7 @@ unsafe fn enc_block<const NS: usize>(
             }
         }
     }
+    NS
 }
 
 /// [`super::dec_dense_many`]: d0_s = relu(b + Σ_k φ_s[k]·W[k, :]), k in order, into 4 padded
