@@ -78,6 +78,14 @@ fn main() {
             }),
             fwd_per_sample,
         ));
+        let u = conv::winograd_weights(&w, c_in, c_out);
+        kernels.push((
+            "fwd-wino",
+            rate(seconds, || {
+                conv::forward_winograd(simd, &inp, c_in, &u, Some(&b), &mut out, c_out, Store::Relu)
+            }),
+            0,
+        ));
         if igrad {
             kernels.push((
                 "input-grad",
@@ -95,6 +103,23 @@ fn main() {
                 }),
                 1,
             ));
+            let ut = conv::winograd_weights(&wt, c_out, c_in);
+            kernels.push((
+                "igrad-wino",
+                rate(seconds, || {
+                    conv::forward_winograd(
+                        simd,
+                        &g_out,
+                        c_out,
+                        &ut,
+                        None,
+                        &mut g_in,
+                        c_in,
+                        Store::Mask(&inp),
+                    )
+                }),
+                0,
+            ));
         }
         kernels.push((
             "weight-grad",
@@ -104,8 +129,10 @@ fn main() {
             1,
         ));
         for (k, per_s, calls) in kernels {
-            let ms = 64.0 * calls as f64 / per_s * 1e3;
-            total_ms += ms;
+            let ms = 64.0 * calls.max(1) as f64 / per_s * 1e3;
+            if calls > 0 {
+                total_ms += ms;
+            }
             println!("{name:<6} {k:<12} {:>7.1}  {ms:>6.2}", flop * per_s * 1e-9);
         }
         std::hint::black_box((&out, &g_in, &dw));

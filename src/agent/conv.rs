@@ -17,6 +17,10 @@
 
 use crate::render::{FRAME_H, FRAME_W};
 
+mod winograd;
+use winograd::forward_impl as winograd_impl;
+pub use winograd::transform_weights as winograd_weights;
+
 /// Plane height (the frame's).
 pub const H: usize = FRAME_H;
 /// Plane width (the frame's).
@@ -230,6 +234,101 @@ pub fn forward(
         }
         co += n;
     }
+}
+
+/// A layer's 3x3 kernel prepared for its forward pass: Winograd-transformed
+/// ([`winograd_weights`]) where F(2x2, 3x3) is the faster route for the layer's shape
+/// ([`winograd_pays`]), as it is otherwise. Built once per update (the transform costs about as
+/// much as one tile row of one plane).
+pub struct Kernel {
+    c_in: usize,
+    c_out: usize,
+    winograd: bool,
+    w: Vec<f32>,
+}
+
+/// Whether F(2x2, 3x3) beats the direct sum for a layer of this shape. Its input and output
+/// transforms cost per channel, its products save per pair of channels, so it pays from 32
+/// pairs on (`examples/conv_layers`, AVX2, one thread: 1.3-1.6x at 128 pairs, 1.1-1.2x at 48,
+/// about even at 32, slower at 16). Fixed by the shape alone, so a run's bits do not depend on
+/// the machine's speed.
+pub fn winograd_pays(c_in: usize, c_out: usize) -> bool {
+    c_in * c_out >= 32
+}
+
+impl Kernel {
+    /// The forward kernel of weights `w` (`[c_out, c_in, 3, 3]`).
+    pub fn new(w: &[f32], c_in: usize, c_out: usize) -> Self {
+        debug_assert_eq!(w.len(), c_out * c_in * 9);
+        let winograd = winograd_pays(c_in, c_out);
+        let w = if winograd {
+            winograd_weights(w, c_in, c_out)
+        } else {
+            w.to_vec()
+        };
+        Self {
+            c_in,
+            c_out,
+            winograd,
+            w,
+        }
+    }
+
+    /// The input-gradient kernel of weights `w` (`[c_out, c_in, 3, 3]`): `∂L/∂in =
+    /// forward(∂L/∂out)` with the flipped, transposed kernel ([`flip_transpose`]).
+    pub fn input_grad(w: &[f32], c_in: usize, c_out: usize) -> Self {
+        Self::new(&flip_transpose(w, c_in, c_out), c_out, c_in)
+    }
+
+    /// `out = store(conv(inp) + bias)`, as [`forward`].
+    pub fn forward(
+        &self,
+        simd: Simd,
+        inp: &[f32],
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        store: Store<'_>,
+    ) {
+        let (c_in, c_out, w) = (self.c_in, self.c_out, &self.w[..]);
+        if self.winograd {
+            forward_winograd(simd, inp, c_in, w, bias, out, c_out, store);
+        } else {
+            forward(simd, inp, c_in, w, bias, out, c_out, store);
+        }
+    }
+}
+
+/// [`forward`] by Winograd's F(2x2, 3x3) ([`winograd`]), with `u` =
+/// [`winograd_weights`]`(w, c_in, c_out)`: the same sums, rounded differently.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_winograd(
+    simd: Simd,
+    inp: &[f32],
+    c_in: usize,
+    u: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    c_out: usize,
+    store: Store<'_>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if simd == Simd::Avx2 && simd.supported() {
+        // SAFETY: `supported` found AVX2 and FMA.
+        return unsafe { winograd::forward_avx2(inp, c_in, u, bias, out, c_out, store) };
+    }
+    forward_winograd_generic(simd, inp, c_in, u, bias, out, c_out, store)
+}
+
+per_level! {
+    fn forward_winograd_generic(
+        inp: &[f32],
+        c_in: usize,
+        u: &[f32],
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        c_out: usize,
+        store: Store<'_>,
+    ) => winograd_impl
 }
 
 /// Defines `$name`, [`fwd_block`] for `$co` output channels, per SIMD level: rows of
@@ -727,6 +826,83 @@ mod tests {
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f32::max);
                 assert!(err < 1e-5, "{c_in}->{c_out} fma={fma}: max error {err}");
+            }
+        }
+    }
+
+    /// F(2x2, 3x3) against the f64 definition, for every store, every level, Fig. 1's layers
+    /// and the input-gradient passes' shapes; and bit-identical across the fusing levels.
+    #[test]
+    fn winograd_matches_the_definition_and_keeps_borders_zero() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let shapes = [
+            (3, 16),
+            (16, 8),
+            (8, 4),
+            (4, 4),
+            (4, 8),
+            (8, 16),
+            (16, 3),
+            (3, 16),
+        ];
+        for (c_in, c_out) in shapes {
+            let inp = random_planes(c_in, &mut rng);
+            let w: Vec<f32> = (0..c_out * c_in * 9)
+                .map(|_| rng.random_range(-0.5..0.5))
+                .collect();
+            let b: Vec<f32> = (0..c_out).map(|_| rng.random_range(-0.5..0.5)).collect();
+            let mask = random_planes(c_out, &mut rng);
+            let want = naive(&inp, c_in, &w, &b, c_out);
+            let u = winograd_weights(&w, c_in, c_out);
+            let mut fused: Option<Vec<u32>> = None;
+            for simd in [Simd::Portable, Simd::Avx2, Simd::Avx512] {
+                if !simd.supported() {
+                    continue;
+                }
+                let name = simd.name();
+                let mut got = planes(c_out);
+                forward_winograd(
+                    simd,
+                    &inp,
+                    c_in,
+                    &u,
+                    Some(&b),
+                    &mut got,
+                    c_out,
+                    Store::Linear,
+                );
+                let err = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f32::max);
+                assert!(err < 1e-5, "{c_in}->{c_out} {name}: max error {err}");
+                let mut relu = planes(c_out);
+                forward_winograd(
+                    simd,
+                    &inp,
+                    c_in,
+                    &u,
+                    Some(&b),
+                    &mut relu,
+                    c_out,
+                    Store::Relu,
+                );
+                let mut masked = planes(c_out);
+                let st = Store::Mask(&mask);
+                forward_winograd(simd, &inp, c_in, &u, Some(&b), &mut masked, c_out, st);
+                for i in 0..got.len() {
+                    assert_eq!(relu[i], got[i].max(0.0), "{name} relu at {i}");
+                    let m = if mask[i] > 0.0 { got[i] } else { 0.0 };
+                    assert_eq!(masked[i], m, "{name} mask at {i}");
+                }
+                if simd != Simd::Portable {
+                    let bits: Vec<u32> = got.iter().map(|x| x.to_bits()).collect();
+                    match &fused {
+                        None => fused = Some(bits),
+                        Some(f) => assert!(*f == bits, "{name} differs from AVX-512"),
+                    }
+                }
             }
         }
     }

@@ -27,7 +27,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::cacla::{finite, CaclaConfig, LatentBatch, PixelBatch, UpdateStats};
-use super::conv::{self, at, madd, per_level, Simd, Store, H, PLANE, W};
+use super::conv::{self, at, madd, per_level, Kernel, Simd, Store, H, PLANE, W};
 use super::nets::{ACTIONS, HEAD_HIDDEN, LATENT};
 use crate::render::FRAME_LEN;
 
@@ -398,23 +398,23 @@ impl Work {
     }
 }
 
-/// Weights rearranged once per update for the backward pass.
+/// Weights rearranged once per update for the forward and backward passes.
 struct Prepared {
-    /// Flipped, transposed kernels (input gradients) of conv e2, e3, d1..d4.
-    e2t: Vec<f32>,
-    e3t: Vec<f32>,
-    d1t: Vec<f32>,
-    d2t: Vec<f32>,
-    d3t: Vec<f32>,
-    d4t: Vec<f32>,
+    /// f's forward kernels, of the network and of the target network (for f′(s′)).
+    enc: EncKernels,
+    target_enc: EncKernels,
+    /// g's forward kernels, d1..d4.
+    dec: [Kernel; 4],
+    /// Input-gradient kernels of e2, e3 and of d1..d4.
+    enc_t: [Kernel; 2],
+    dec_t: [Kernel; 4],
     /// The encoder's dense weight transposed, `[16, 8192]`.
     eft: Vec<f32>,
 }
 
 impl Prepared {
-    fn new(net: &[f32]) -> Self {
+    fn new(net: &[f32], target: &[f32]) -> Self {
         let w = |i| ten(net, &NET_OFF, i);
-        let flip = |l: ConvLayer| conv::flip_transpose(w(l.w), l.c_in, l.c_out);
         let efw = w(t::EFW);
         let mut eft = vec![0.0; efw.len()];
         for i in 0..BOT * HW {
@@ -423,12 +423,11 @@ impl Prepared {
             }
         }
         Self {
-            e2t: flip(E2),
-            e3t: flip(E3),
-            d1t: flip(D1),
-            d2t: flip(D2),
-            d3t: flip(D3),
-            d4t: flip(D4),
+            enc: EncKernels::new(net),
+            target_enc: EncKernels::new(target),
+            dec: [D1, D2, D3, D4].map(|l| l.kernel(net)),
+            enc_t: [E2, E3].map(|l| l.input_grad_kernel(net)),
+            dec_t: [D1, D2, D3, D4].map(|l| l.input_grad_kernel(net)),
             eft,
         }
     }
@@ -480,10 +479,38 @@ const D2: ConvLayer = layer(t::D2W, 4, 8);
 const D3: ConvLayer = layer(t::D3W, 8, 16);
 const D4: ConvLayer = layer(t::D4W, 16, 3);
 
-/// out = store(conv(inp) + b) for layer `l` of `net`.
-fn conv_forward(simd: Simd, net: &[f32], l: ConvLayer, inp: &[f32], out: &mut [f32], store: Store) {
-    let (w, b) = (ten(net, &NET_OFF, l.w), ten(net, &NET_OFF, l.w + 1));
-    conv::forward(simd, inp, l.c_in, w, Some(b), out, l.c_out, store);
+impl ConvLayer {
+    /// The layer's forward kernel in `net`.
+    fn kernel(self, net: &[f32]) -> Kernel {
+        Kernel::new(ten(net, &NET_OFF, self.w), self.c_in, self.c_out)
+    }
+
+    /// The layer's input-gradient kernel in `net`.
+    fn input_grad_kernel(self, net: &[f32]) -> Kernel {
+        Kernel::input_grad(ten(net, &NET_OFF, self.w), self.c_in, self.c_out)
+    }
+}
+
+/// f's conv kernels (e1, e2, e3) of one network, built once per update or encoding pass.
+struct EncKernels([Kernel; 3]);
+
+impl EncKernels {
+    fn new(net: &[f32]) -> Self {
+        Self([E1, E2, E3].map(|l| l.kernel(net)))
+    }
+}
+
+/// out = store(conv(inp) + b) for layer `l` of `net`, `k` its kernel.
+fn conv_forward(
+    simd: Simd,
+    net: &[f32],
+    l: ConvLayer,
+    k: &Kernel,
+    inp: &[f32],
+    out: &mut [f32],
+    store: Store,
+) {
+    k.forward(simd, inp, Some(ten(net, &NET_OFF, l.w + 1)), out, store);
 }
 
 /// (∂W, ∂b) of layer `wi` (its bias is `wi + 1`) in a gradient vector.
@@ -497,11 +524,11 @@ fn grad_of(g: &mut [f32], wi: usize) -> (&mut [f32], &mut [f32]) {
 
 /// Backward through conv layer `l` from `g_out` (the gradient at its pre-activation output):
 /// ∂W and ∂b from its input `inp` into `grads`, and, with `g_in`, ∂inp through the ReLU that
-/// made `inp` (masked by inp > 0). `wt` is the layer's [`conv::flip_transpose`].
+/// made `inp` (masked by inp > 0). `kt` is the layer's input-gradient kernel.
 fn conv_backward(
     simd: Simd,
     l: ConvLayer,
-    wt: &[f32],
+    kt: Option<&Kernel>,
     inp: &[f32],
     g_out: &[f32],
     grads: &mut [f32],
@@ -510,28 +537,20 @@ fn conv_backward(
     let (dw, db) = grad_of(grads, l.w);
     conv::weight_grad(simd, inp, l.c_in, g_out, l.c_out, dw, db);
     if let Some(g_in) = g_in {
-        conv::forward(
-            simd,
-            g_out,
-            l.c_out,
-            wt,
-            None,
-            g_in,
-            l.c_in,
-            Store::Mask(inp),
-        );
+        let kt = kt.expect("an input-gradient kernel where the input gradient is wanted");
+        kt.forward(simd, g_out, None, g_in, Store::Mask(inp));
     }
 }
 
 /// f(s): u8 frame → φ, leaving h1..h3 in `wk`.
-fn encoder(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
-    encoder_convs(simd, net, frame, wk);
+fn encoder(simd: Simd, net: &[f32], k: &EncKernels, frame: &[u8], wk: &mut EncWork) {
+    encoder_convs(simd, net, k, frame, wk);
     let w = |i| ten(net, &NET_OFF, i);
     enc_dense(simd, &wk.h3, w(t::EFW), w(t::EFB), &mut wk.phi);
 }
 
 /// f(s) up to its dense layer: u8 frame → h1..h3 in `wk`.
-fn encoder_convs(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
+fn encoder_convs(simd: Simd, net: &[f32], k: &EncKernels, frame: &[u8], wk: &mut EncWork) {
     for c in 0..3 {
         for y in 0..H {
             let src = &frame[(c * H + y) * W..][..W];
@@ -541,9 +560,10 @@ fn encoder_convs(simd: Simd, net: &[f32], frame: &[u8], wk: &mut EncWork) {
             }
         }
     }
-    conv_forward(simd, net, E1, &wk.x, &mut wk.h1, Store::Relu);
-    conv_forward(simd, net, E2, &wk.h1, &mut wk.h2, Store::Relu);
-    conv_forward(simd, net, E3, &wk.h2, &mut wk.h3, Store::Relu);
+    let [k1, k2, k3] = &k.0;
+    conv_forward(simd, net, E1, k1, &wk.x, &mut wk.h1, Store::Relu);
+    conv_forward(simd, net, E2, k2, &wk.h1, &mut wk.h2, Store::Relu);
+    conv_forward(simd, net, E3, k3, &wk.h2, &mut wk.h3, Store::Relu);
 }
 
 per_level! {
@@ -1064,7 +1084,13 @@ fn pixel_group(
     // ---- y = r + γ(1 − done)·V′(f′(s′)): the convs sample by sample in one scratch, the dense
     //      layer for the group at once.
     for (s, i) in rows.clone().enumerate() {
-        encoder_convs(simd, target, b.s_next.get(i), &mut wk.enc[0]);
+        encoder_convs(
+            simd,
+            target,
+            &prep.target_enc,
+            b.s_next.get(i),
+            &mut wk.enc[0],
+        );
         unpad_planes(&wk.enc[0].h3, &mut wk.h3_flat[s * BOT * HW..][..BOT * HW]);
     }
     let mut phi = [[0.0f32; LATENT]; GROUP];
@@ -1123,7 +1149,7 @@ fn sub_group(
     let ms = y.len();
     // ---- forward through f: the convs per sample, the dense layer and g's for all at once.
     for ls in 0..ms {
-        encoder_convs(simd, net, b.s.get(first + ls), &mut wk.enc[ls]);
+        encoder_convs(simd, net, &prep.enc, b.s.get(first + ls), &mut wk.enc[ls]);
         unpad_planes(&wk.enc[ls].h3, &mut wk.h3_flat[ls * BOT * HW..][..BOT * HW]);
     }
     let mut phi = [[0.0f32; LATENT]; SUB];
@@ -1182,9 +1208,10 @@ fn sub_group(
     let (enc, gh3) = (&wk.enc[..ms], &mut wk.gh3[..ms]);
     enc_dense_back_many(simd, enc, &prep.eft, &wk.gphi[..ms], db, gh3);
     for (e, gh3) in enc.iter().zip(gh3.iter()) {
-        conv_backward(simd, E3, &prep.e3t, &e.h2, gh3, g, Some(&mut wk.ga));
-        conv_backward(simd, E2, &prep.e2t, &e.h1, &wk.ga, g, Some(&mut wk.gb));
-        conv_backward(simd, E1, &[], &e.x, &wk.gb, g, None);
+        let [t2, t3] = &prep.enc_t;
+        conv_backward(simd, E3, Some(t3), &e.h2, gh3, g, Some(&mut wk.ga));
+        conv_backward(simd, E2, Some(t2), &e.h1, &wk.ga, g, Some(&mut wk.gb));
+        conv_backward(simd, E1, None, &e.x, &wk.gb, g, None);
     }
 }
 
@@ -1206,10 +1233,11 @@ fn decoder_sample(
     g: &mut [f32],
 ) -> f32 {
     let (d0, e) = (&wk.d0[slot], &wk.enc[slot]);
-    conv_forward(simd, net, D1, d0, &mut wk.d1, Store::Relu);
-    conv_forward(simd, net, D2, &wk.d1, &mut wk.d2, Store::Relu);
-    conv_forward(simd, net, D3, &wk.d2, &mut wk.d3, Store::Relu);
-    conv_forward(simd, net, D4, &wk.d3, &mut wk.rec, Store::Linear);
+    let [k1, k2, k3, k4] = &prep.dec;
+    conv_forward(simd, net, D1, k1, d0, &mut wk.d1, Store::Relu);
+    conv_forward(simd, net, D2, k2, &wk.d1, &mut wk.d2, Store::Relu);
+    conv_forward(simd, net, D3, k3, &wk.d2, &mut wk.d3, Store::Relu);
+    conv_forward(simd, net, D4, k4, &wk.d3, &mut wk.rec, Store::Linear);
     let v = critic_head(net, &e.phi, &mut wk.vh[slot]);
     wk.delta[slot] = y_td - v;
 
@@ -1229,10 +1257,11 @@ fn decoder_sample(
     }
 
     // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4).
-    conv_backward(simd, D4, &prep.d4t, &wk.d3, &wk.ga, g, Some(&mut wk.gb));
-    conv_backward(simd, D3, &prep.d3t, &wk.d2, &wk.gb, g, Some(&mut wk.ga));
-    conv_backward(simd, D2, &prep.d2t, &wk.d1, &wk.ga, g, Some(&mut wk.gb));
-    conv_backward(simd, D1, &prep.d1t, d0, &wk.gb, g, Some(&mut wk.ga));
+    let [t1, t2, t3, t4] = &prep.dec_t;
+    conv_backward(simd, D4, Some(t4), &wk.d3, &wk.ga, g, Some(&mut wk.gb));
+    conv_backward(simd, D3, Some(t3), &wk.d2, &wk.gb, g, Some(&mut wk.ga));
+    conv_backward(simd, D2, Some(t2), &wk.d1, &wk.ga, g, Some(&mut wk.gb));
+    conv_backward(simd, D1, Some(t1), d0, &wk.gb, g, Some(&mut wk.ga));
     kept.phi[ks] = e.phi;
     keep_blocked::<DEC_JB>(&wk.ga, &mut kept.g_dec, ks);
     sq
@@ -1323,13 +1352,14 @@ impl CpuLearner {
     /// φ = f(s) for u8 frames `[N, 3, 32, 64]`.
     pub fn encode(&self, frames: &[u8]) -> Vec<[f32; LATENT]> {
         let (simd, net) = (self.simd, &self.nets.net);
+        let k = EncKernels::new(net);
         let chunks: Vec<Vec<[f32; LATENT]>> = frames
             .par_chunks(FRAME_LEN * ENCODE_CHUNK)
             .map(|c| {
                 let mut wk = EncWork::new();
                 c.chunks_exact(FRAME_LEN)
                     .map(|f| {
-                        encoder(simd, net, f, &mut wk);
+                        encoder(simd, net, &k, f, &mut wk);
                         wk.phi
                     })
                     .collect()
@@ -1344,6 +1374,7 @@ impl CpuLearner {
     /// [`crate::run_state::latent_health`]).
     pub fn encoder_activity(&self, frames: &[u8]) -> EncoderActivity {
         let (simd, net) = (self.simd, &self.nets.net);
+        let k = EncKernels::new(net);
         let mut wk = EncWork::new();
         let mut alive = [
             vec![false; E1.c_out],
@@ -1352,7 +1383,7 @@ impl CpuLearner {
         ];
         let mut phi = Vec::with_capacity(frames.len() / FRAME_LEN);
         for f in frames.chunks_exact(FRAME_LEN) {
-            encoder(simd, net, f, &mut wk);
+            encoder(simd, net, &k, f, &mut wk);
             for (layer, h) in [&wk.h1, &wk.h2, &wk.h3].into_iter().enumerate() {
                 for (c, a) in alive[layer].iter_mut().enumerate() {
                     *a |= h[c * PLANE..(c + 1) * PLANE].iter().any(|&x| x > 0.0);
@@ -1396,7 +1427,7 @@ impl CpuLearner {
     pub fn pixel_update(&mut self, b: &PixelBatch) -> Result<UpdateStats> {
         let n = b.r.len();
         assert!(b.s.len() == n && b.s_next.len() == n && b.s.whole() && b.s_next.whole());
-        let prep = Prepared::new(&self.nets.net);
+        let prep = Prepared::new(&self.nets.net, &self.nets.target);
         let coef = Coef {
             rec: 2.0 * self.cfg.lambda_rec / (n as f32 * self.cfg.rec_reduction.per_frame()),
             critic: 2.0 * self.cfg.lambda_critic / n as f32,
