@@ -1215,6 +1215,68 @@ fn sub_group(
     }
 }
 
+per_level! {
+    /// g's sigmoid output over its 3 planes and the loss gradient there: `rec ← σ(rec)`,
+    /// `ga = coef·(rec − x)·rec·(1 − rec)`, and `sq = Σ (rec − x)²`, summed in 8 lanes along
+    /// each row (rows in order) and the lanes then added in order.
+    fn sigmoid_loss(rec: &mut [f32], x: &[f32], ga: &mut [f32], coef: f32, sq: &mut f32)
+        => sigmoid_loss_impl
+}
+
+#[inline(always)]
+fn sigmoid_loss_impl<const FMA: bool>(
+    rec: &mut [f32],
+    x: &[f32],
+    ga: &mut [f32],
+    coef: f32,
+    sq: &mut f32,
+) {
+    const L: usize = 8;
+    let mut acc = [0.0f32; L];
+    for c in 0..3 {
+        for y in 0..H {
+            let i0 = c * PLANE + at(y, 0);
+            let (r_row, x_row, g_row) = (&mut rec[i0..i0 + W], &x[i0..i0 + W], &mut ga[i0..i0 + W]);
+            for x0 in (0..W).step_by(L) {
+                for l in 0..L {
+                    let r = 1.0 / (1.0 + exp_poly::<FMA>(-r_row[x0 + l]));
+                    r_row[x0 + l] = r;
+                    let d = r - x_row[x0 + l];
+                    acc[l] = madd::<FMA>(d, d, acc[l]);
+                    g_row[x0 + l] = coef * d * r * (1.0 - r);
+                }
+            }
+        }
+    }
+    *sq = acc.iter().fold(0.0f32, |a, &s| a + s);
+}
+
+/// e^x for the sigmoid, in operations that vectorise (libm's `expf` is a call per pixel):
+/// Cephes' `expf`, x = n·ln 2 + r with |r| <= ln 2 / 2 and a degree-7 polynomial in r, within
+/// 1 ulp of e^x for x in [−87, 88] (0.68 measured, the unit test); x is clamped to [−88, 88], below which it
+/// returns 0 (e^−88 ≈ 6e−39 is subnormal) rather than a subnormal.
+#[inline(always)]
+fn exp_poly<const FMA: bool>(x: f32) -> f32 {
+    let x = x.clamp(-88.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    // r = x − n·ln 2, ln 2 in two parts so that n·ln2_hi is exact.
+    let r = madd::<FMA>(n, -0.693_359_4, x);
+    let r = madd::<FMA>(n, 2.121_944_4e-4, r);
+    let mut p = 1.987_569_1e-4;
+    for c in [
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        0.166_666_65,
+        0.5,
+    ] {
+        p = madd::<FMA>(p, r, c);
+    }
+    let y = madd::<FMA>(p, r * r, r) + 1.0;
+    // 2^n by its exponent bits (n in [−127, 127]; 2^−127 has none and gives 0).
+    y * f32::from_bits(((n as i32 + 127).max(0) as u32) << 23)
+}
+
 /// g's convs (d1..d4) and V on the sample in scratch slot `slot` (its d0 and φ ready), the
 /// sigmoid output's loss gradient, and the backward pass through g's convs down to ∂(d0's
 /// pre-activation), kept at `ks`, the sample's index in its group, for the dense layer; δ and
@@ -1243,18 +1305,7 @@ fn decoder_sample(
 
     // ---- ∂/∂z of the sigmoid output: coef·(rec − s)·rec·(1 − rec), into ga (3 planes).
     let mut sq = 0.0f32;
-    for c in 0..3 {
-        for y in 0..H {
-            let i0 = c * PLANE + at(y, 0);
-            for x in 0..W {
-                let r = 1.0 / (1.0 + (-wk.rec[i0 + x]).exp());
-                wk.rec[i0 + x] = r;
-                let d = r - e.x[i0 + x];
-                sq += d * d;
-                wk.ga[i0 + x] = coef.rec * d * r * (1.0 - r);
-            }
-        }
-    }
+    sigmoid_loss(simd, &mut wk.rec, &e.x, &mut wk.ga, coef.rec, &mut sq);
 
     // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4).
     let [t1, t2, t3, t4] = &prep.dec_t;
@@ -1623,6 +1674,31 @@ pub fn pixel_update_flop(b: usize) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `exp_poly` within 1 ulp (of |e^x|·ε) of e^x (in f64) over the range a sigmoid's input spans, at both
+    /// rounding modes; and the sigmoid's saturation.
+    #[test]
+    fn the_vectorised_exp_is_within_1_ulp() {
+        for fma in [false, true] {
+            let mut worst = 0.0f64;
+            let mut x = -87.0f32;
+            while x < 88.0 {
+                let got = if fma {
+                    exp_poly::<true>(x)
+                } else {
+                    exp_poly::<false>(x)
+                } as f64;
+                let want = (x as f64).exp();
+                let ulp = (want as f32).abs() as f64 * f32::EPSILON as f64;
+                worst = worst.max((got - want).abs() / ulp);
+                x += 0.000_37;
+            }
+            assert!(worst <= 1.0, "fma={fma}: {worst} ulp");
+        }
+        assert_eq!(exp_poly::<true>(-1000.0), 0.0);
+        assert!(exp_poly::<true>(1000.0).is_finite());
+        assert_eq!(exp_poly::<true>(0.0), 1.0);
+    }
 
     fn learner() -> CpuLearner {
         CpuLearner::new(
