@@ -211,6 +211,21 @@ fn output_transform(
     }
 }
 
+/// [`forward_avx2`]'s per-chunk buffers.
+#[cfg(target_arch = "x86_64")]
+struct Avx2Scratch {
+    v: [[[std::arch::x86_64::__m256; 2]; MAX_C]; 16],
+    m: [[[std::arch::x86_64::__m256; 2]; MAX_C]; 16],
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    static SCRATCH: std::cell::UnsafeCell<Box<Avx2Scratch>> = std::cell::UnsafeCell::new(
+        // SAFETY: all-zero bits are valid `__m256`s.
+        unsafe { Box::<Avx2Scratch>::new_zeroed().assume_init() },
+    );
+}
+
 /// [`forward_impl`] with AVX2 intrinsics: the same operations per tile in the same order, so the
 /// same bits (LLVM left the input transform's stride-2 column reads scalar).
 ///
@@ -243,9 +258,13 @@ pub unsafe fn forward_avx2(
     if let Some(b) = bias {
         assert!(b.len() >= c_out);
     }
-    // v[p][ci][half] and m[p][co][half]: 8 tiles per register.
-    let mut v = [[[_mm256_setzero_ps(); 2]; MAX_C]; 16];
-    let mut m = [[[_mm256_setzero_ps(); 2]; MAX_C]; 16];
+    // v[p][ci][half] and m[p][co][half]: 8 tiles per register, in this thread's scratch (32
+    // KiB that a local array would zero on every call). Every element read below is written
+    // first in the same call.
+    let scratch = SCRATCH.with(|s| s.get());
+    // SAFETY: the scratch is this thread's, and no other borrow of it is alive (this function
+    // does not recurse or call out while holding it).
+    let Avx2Scratch { v, m } = &mut **scratch;
     let ip = inp.as_ptr();
     let op = out.as_mut_ptr();
     for ty in 0..H / 2 {
