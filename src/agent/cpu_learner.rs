@@ -1657,7 +1657,10 @@ fn weighted_mse(delta: &[f32], w: &[f32]) -> f32 {
 
 /// Floating-point operations of one pixel update at batch `b` (2 per multiply-add): the target
 /// encoder on s′, the forward pass of f, g and V, the weight gradients of every layer and the
-/// input gradients of every layer but the first.
+/// input gradients of every layer but the first, each conv counted as the direct sum (9
+/// multiply-adds per pixel and channel pair). The conv passes that run by Winograd's F(2x2, 3x3)
+/// ([`conv::Kernel`]) do fewer, so a rate from this count is the update's work per second (an
+/// *effective* rate), which can pass the FMA peak.
 pub fn pixel_update_flop(b: usize) -> f64 {
     let conv = |l: ConvLayer| (HW * 9 * l.c_in * l.c_out) as f64;
     let dense = (BOT * HW * LATENT) as f64;
