@@ -1,9 +1,11 @@
 //! Where the Eq. 5 update's conv time goes, layer by layer (issue 22): each of Fig. 1's seven
-//! 3x3 convs timed alone, hot in cache, as `cpu_learner::pixel_sample` calls it per sample:
-//! the forward pass, the input gradient (a forward pass with the flipped, transposed kernel and
-//! the ReLU mask) and the weight gradient. Prints ms per update (× 64 samples, × 2 for the
-//! encoder's forward, which the target encoder repeats on s′) and GFLOP/s per kernel, on one
-//! thread at the learner's SIMD level.
+//! 3x3 convs timed alone, hot in cache, as the CPU learner calls it per sample: the forward
+//! pass and the input gradient (a forward pass with the flipped, transposed kernel and the ReLU
+//! mask), each by the direct row kernel and by Winograd's F(2x2, 3x3) (`-wino`), and the weight
+//! gradient. Prints ms per update (× 64 samples, × 2 for the encoder's forward, which the target
+//! encoder repeats on s′) and GFLOP/s per kernel counted as direct sums (for `-wino`, an
+//! effective rate), on one thread at the learner's SIMD level; the total adds the route
+//! `conv::Kernel` takes for each shape.
 //!
 //!     cargo run --release --example conv_layers [-- SECONDS_PER_KERNEL]
 //!
@@ -70,13 +72,18 @@ fn main() {
         let mut g_in = conv::planes(c_in);
         let (mut dw, mut db) = (vec![0.0f32; w.len()], vec![0.0f32; c_out]);
         let flop = (2 * H * W * 9 * c_in * c_out) as f64;
-        let mut kernels: Vec<(&str, f64, usize)> = Vec::new();
+        // (kernel, calls per second, calls per sample, counted in the total: the route
+        // `conv::Kernel` takes for this shape)
+        let wino = conv::winograd_pays(c_in, c_out);
+        let wino_t = conv::winograd_pays(c_out, c_in);
+        let mut kernels: Vec<(&str, f64, usize, bool)> = Vec::new();
         kernels.push((
             "forward",
             rate(seconds, || {
                 conv::forward(simd, &inp, c_in, &w, Some(&b), &mut out, c_out, Store::Relu)
             }),
             fwd_per_sample,
+            !wino,
         ));
         let u = conv::winograd_weights(&w, c_in, c_out);
         kernels.push((
@@ -84,7 +91,8 @@ fn main() {
             rate(seconds, || {
                 conv::forward_winograd(simd, &inp, c_in, &u, Some(&b), &mut out, c_out, Store::Relu)
             }),
-            0,
+            fwd_per_sample,
+            wino,
         ));
         if igrad {
             kernels.push((
@@ -102,6 +110,7 @@ fn main() {
                     )
                 }),
                 1,
+                !wino_t,
             ));
             let ut = conv::winograd_weights(&wt, c_out, c_in);
             kernels.push((
@@ -118,7 +127,8 @@ fn main() {
                         Store::Mask(&inp),
                     )
                 }),
-                0,
+                1,
+                wino_t,
             ));
         }
         kernels.push((
@@ -127,15 +137,18 @@ fn main() {
                 conv::weight_grad(simd, &inp, c_in, &g_out, c_out, &mut dw, &mut db)
             }),
             1,
+            true,
         ));
-        for (k, per_s, calls) in kernels {
-            let ms = 64.0 * calls.max(1) as f64 / per_s * 1e3;
-            if calls > 0 {
+        for (k, per_s, calls, counted) in kernels {
+            let ms = 64.0 * calls as f64 / per_s * 1e3;
+            if counted {
                 total_ms += ms;
             }
             println!("{name:<6} {k:<12} {:>7.1}  {ms:>6.2}", flop * per_s * 1e-9);
         }
         std::hint::black_box((&out, &g_in, &dw));
     }
-    println!("all convs: {total_ms:.1} ms per update on one thread");
+    println!(
+        "all convs, by the routes the learner takes: {total_ms:.1} ms per update on one thread"
+    );
 }
