@@ -12,10 +12,12 @@
 //!   Aᵀ = [1 1 1 0; 0 1 −1 −1].
 //!
 //! It is the same sum as the direct one, but rounded differently: the transforms add and
-//! subtract inputs before the multiplies. Every operation runs in a fixed order per pixel, so
-//! results are bit-identical for any thread count and any SIMD level that fuses (AVX-512 and
-//! AVX2 run the same code), and differ from the direct sum by float rounding (the module's tests
-//! bound it against an f64 reference).
+//! subtract inputs before the multiplies. Every operation runs in a fixed order per tile, so
+//! results are bit-identical for any thread count, and for both levels that fuse: AVX-512 runs
+//! the plain loop ([`forward_impl`]) compiled for it, AVX2 its intrinsics copy
+//! ([`forward_avx2`]), and a unit test holds the two to the same bits. They differ from the
+//! direct sum (and the portable level, which rounds twice, from both) by float rounding, which
+//! the tests bound against an f64 reference. Used where [`super::winograd_pays`] says so.
 //!
 //! The planes are walked in *chunks* of [`T`] tiles along a tile row (2 output rows, 32 output
 //! pixels), so a chunk's transformed inputs (`v`, 16 · c_in · T floats) and products (`m`)
