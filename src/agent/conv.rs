@@ -238,12 +238,12 @@ pub fn forward(
 
 /// A layer's 3x3 kernel prepared for its forward pass: Winograd-transformed
 /// ([`winograd_weights`]) where F(2x2, 3x3) is the faster route for the layer's shape
-/// ([`winograd_pays`]), as it is otherwise. Built once per update (the transform costs about as
+/// ([`winograd_pays`]), the weights as they are otherwise. Built once per update (the transform costs about as
 /// much as one tile row of one plane).
 pub struct Kernel {
     c_in: usize,
     c_out: usize,
-    winograd: bool,
+    /// [`winograd_weights`] where [`winograd_pays`] for (c_in, c_out), the weights otherwise.
     w: Vec<f32>,
 }
 
@@ -260,18 +260,12 @@ impl Kernel {
     /// The forward kernel of weights `w` (`[c_out, c_in, 3, 3]`).
     pub fn new(w: &[f32], c_in: usize, c_out: usize) -> Self {
         debug_assert_eq!(w.len(), c_out * c_in * 9);
-        let winograd = winograd_pays(c_in, c_out);
-        let w = if winograd {
+        let w = if winograd_pays(c_in, c_out) {
             winograd_weights(w, c_in, c_out)
         } else {
             w.to_vec()
         };
-        Self {
-            c_in,
-            c_out,
-            winograd,
-            w,
-        }
+        Self { c_in, c_out, w }
     }
 
     /// The input-gradient kernel of weights `w` (`[c_out, c_in, 3, 3]`): `∂L/∂in =
@@ -290,7 +284,7 @@ impl Kernel {
         store: Store<'_>,
     ) {
         let (c_in, c_out, w) = (self.c_in, self.c_out, &self.w[..]);
-        if self.winograd {
+        if winograd_pays(c_in, c_out) {
             forward_winograd(simd, inp, c_in, w, bias, out, c_out, store);
         } else {
             forward(simd, inp, c_in, w, bias, out, c_out, store);

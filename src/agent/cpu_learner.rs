@@ -524,20 +524,18 @@ fn grad_of(g: &mut [f32], wi: usize) -> (&mut [f32], &mut [f32]) {
 
 /// Backward through conv layer `l` from `g_out` (the gradient at its pre-activation output):
 /// ∂W and ∂b from its input `inp` into `grads`, and, with `g_in`, ∂inp through the ReLU that
-/// made `inp` (masked by inp > 0). `kt` is the layer's input-gradient kernel.
+/// made `inp` (masked by inp > 0), by the layer's input-gradient kernel `kt`.
 fn conv_backward(
     simd: Simd,
     l: ConvLayer,
-    kt: Option<&Kernel>,
     inp: &[f32],
     g_out: &[f32],
     grads: &mut [f32],
-    g_in: Option<&mut [f32]>,
+    g_in: Option<(&Kernel, &mut [f32])>,
 ) {
     let (dw, db) = grad_of(grads, l.w);
     conv::weight_grad(simd, inp, l.c_in, g_out, l.c_out, dw, db);
-    if let Some(g_in) = g_in {
-        let kt = kt.expect("an input-gradient kernel where the input gradient is wanted");
+    if let Some((kt, g_in)) = g_in {
         kt.forward(simd, g_out, None, g_in, Store::Mask(inp));
     }
 }
@@ -1209,9 +1207,9 @@ fn sub_group(
     enc_dense_back_many(simd, enc, &prep.eft, &wk.gphi[..ms], db, gh3);
     for (e, gh3) in enc.iter().zip(gh3.iter()) {
         let [t2, t3] = &prep.enc_t;
-        conv_backward(simd, E3, Some(t3), &e.h2, gh3, g, Some(&mut wk.ga));
-        conv_backward(simd, E2, Some(t2), &e.h1, &wk.ga, g, Some(&mut wk.gb));
-        conv_backward(simd, E1, None, &e.x, &wk.gb, g, None);
+        conv_backward(simd, E3, &e.h2, gh3, g, Some((t3, &mut wk.ga)));
+        conv_backward(simd, E2, &e.h1, &wk.ga, g, Some((t2, &mut wk.gb)));
+        conv_backward(simd, E1, &e.x, &wk.gb, g, None);
     }
 }
 
@@ -1253,8 +1251,8 @@ fn sigmoid_loss_impl<const FMA: bool>(
 
 /// e^x for the sigmoid, in operations that vectorise (libm's `expf` is a call per pixel):
 /// Cephes' `expf`, x = n·ln 2 + r with |r| <= ln 2 / 2 and a degree-7 polynomial in r, within
-/// 1 ulp of e^x for x in [−87, 88] (0.68 measured, the unit test); x is clamped to [−88, 88], below which it
-/// returns 0 (e^−88 ≈ 6e−39 is subnormal) rather than a subnormal.
+/// 1 ulp of e^x for x in [−87, 88] (0.68 measured, the unit test); x is clamped to [−88, 88],
+/// below which it returns 0 (e^−88 ≈ 6e−39 is subnormal) rather than a subnormal.
 #[inline(always)]
 fn exp_poly<const FMA: bool>(x: f32) -> f32 {
     let x = x.clamp(-88.0, 88.0);
@@ -1309,10 +1307,10 @@ fn decoder_sample(
 
     // ---- backward through g: d4 (16→3), d3 (8→16), d2 (4→8), d1 (4→4).
     let [t1, t2, t3, t4] = &prep.dec_t;
-    conv_backward(simd, D4, Some(t4), &wk.d3, &wk.ga, g, Some(&mut wk.gb));
-    conv_backward(simd, D3, Some(t3), &wk.d2, &wk.gb, g, Some(&mut wk.ga));
-    conv_backward(simd, D2, Some(t2), &wk.d1, &wk.ga, g, Some(&mut wk.gb));
-    conv_backward(simd, D1, Some(t1), d0, &wk.gb, g, Some(&mut wk.ga));
+    conv_backward(simd, D4, &wk.d3, &wk.ga, g, Some((t4, &mut wk.gb)));
+    conv_backward(simd, D3, &wk.d2, &wk.gb, g, Some((t3, &mut wk.ga)));
+    conv_backward(simd, D2, &wk.d1, &wk.ga, g, Some((t2, &mut wk.gb)));
+    conv_backward(simd, D1, d0, &wk.gb, g, Some((t1, &mut wk.ga)));
     kept.phi[ks] = e.phi;
     keep_blocked::<DEC_JB>(&wk.ga, &mut kept.g_dec, ks);
     sq
@@ -1678,8 +1676,8 @@ pub fn pixel_update_flop(b: usize) -> f64 {
 mod tests {
     use super::*;
 
-    /// `exp_poly` within 1 ulp (of |e^x|·ε) of e^x (in f64) over the range a sigmoid's input spans, at both
-    /// rounding modes; and the sigmoid's saturation.
+    /// `exp_poly` within 1 ulp (of |e^x|·ε) of e^x (in f64) over the range a sigmoid's input
+    /// spans, fused and not; and the sigmoid's saturation.
     #[test]
     fn the_vectorised_exp_is_within_1_ulp() {
         for fma in [false, true] {

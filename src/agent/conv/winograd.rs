@@ -61,6 +61,28 @@ pub fn transform_weights(w: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
     u
 }
 
+/// Checks the sizes both copies of the forward pass index by (the AVX2 copy's raw loads rely on
+/// them) and returns `co_pad`, c_out rounded up to [`CB`].
+fn checked_co_pad(
+    inp: &[f32],
+    c_in: usize,
+    u: &[f32],
+    bias: Option<&[f32]>,
+    out: &[f32],
+    c_out: usize,
+    store: Store,
+) -> usize {
+    assert!(c_in <= MAX_C && c_out <= MAX_C, "at most {MAX_C} channels");
+    let co_pad = c_out.next_multiple_of(CB);
+    assert!(u.len() == 16 * c_in * co_pad);
+    assert!(inp.len() >= c_in * PLANE && out.len() >= c_out * PLANE);
+    if let Store::Mask(mask) = store {
+        assert!(mask.len() >= c_out * PLANE);
+    }
+    assert!(bias.is_none_or(|b| b.len() >= c_out));
+    co_pad
+}
+
 /// [`super::forward`] by F(2x2, 3x3), with `u` from [`transform_weights`].
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -73,10 +95,7 @@ pub fn forward_impl<const FMA: bool>(
     c_out: usize,
     store: Store,
 ) {
-    assert!(c_in <= MAX_C && c_out <= MAX_C, "at most {MAX_C} channels");
-    let co_pad = c_out.next_multiple_of(CB);
-    assert!(u.len() == 16 * c_in * co_pad);
-    assert!(inp.len() >= c_in * PLANE && out.len() >= c_out * PLANE);
+    let co_pad = checked_co_pad(inp, c_in, u, bias, out, c_out, store);
     let mut v = [[[0.0f32; T]; MAX_C]; 16];
     let mut m = [[[0.0f32; T]; MAX_C]; 16];
     for ty in 0..H / 2 {
@@ -250,16 +269,7 @@ pub unsafe fn forward_avx2(
     store: Store,
 ) {
     use std::arch::x86_64::*;
-    assert!(c_in <= MAX_C && c_out <= MAX_C, "at most {MAX_C} channels");
-    let co_pad = c_out.next_multiple_of(CB);
-    assert!(u.len() == 16 * c_in * co_pad);
-    assert!(inp.len() >= c_in * PLANE && out.len() >= c_out * PLANE);
-    if let Store::Mask(mask) = store {
-        assert!(mask.len() >= c_out * PLANE);
-    }
-    if let Some(b) = bias {
-        assert!(b.len() >= c_out);
-    }
+    let co_pad = checked_co_pad(inp, c_in, u, bias, out, c_out, store);
     // v[p][ci][half] and m[p][co][half]: 8 tiles per register, in this thread's scratch (32
     // KiB that a local array would zero on every call). Every element read below is written
     // first in the same call.
