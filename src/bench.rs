@@ -506,6 +506,7 @@ pub fn train(
         "vecenv_threads": cfg.threads,
         "learner_threads": rayon::current_num_threads(),
         "variant": cfg.variant,
+        "observation": cfg.observation.name(),
         "device": device.describe(),
         "ae_updates_per_transition": cfg.ae_updates_per_transition,
         "latent_updates_per_transition": cfg.latent_updates_per_transition,

@@ -56,8 +56,11 @@ pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
 /// `metrics.csv` (`rollouts`, `capped_rollouts`). Version 8: the trainer's config gained
 /// `target_updates` and `beta_anneal_episodes`, the world model's `model_steps`, the loss window
 /// the target-update and model-step counts, imagination its rejected-rollout count. A kind
-/// whose payload did not change may still read older files ([`load_since`]).
-pub const FORMAT_VERSION: u32 = 8;
+/// whose payload did not change may still read older files ([`load_since`]). Version 9
+/// (2026-12-21): the trainer's config gained `observation`, `state_time`, `time_limit` and
+/// `intrinsic_minmax`, its state the real-transition buffer of `observation = "state"`, and
+/// r_int's baseline its running range.
+pub const FORMAT_VERSION: u32 = 9;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.

@@ -24,6 +24,41 @@ pub enum TargetUpdates {
     PerUpdate,
 }
 
+/// What the networks see (`observation`; ManiSkill's `obs_mode` is the model).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Observation {
+    /// The 64x32 RGB frame through the encoder: φ = f(s) (§V, the paper).
+    #[default]
+    Pixels,
+    /// The world's true state as φ ([`crate::sim::state`]): no encoder, no decoder; the Eq. 5
+    /// update becomes the critic head's update on real transitions (issue 35).
+    State,
+}
+
+impl Observation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pixels => "pixels",
+            Self::State => "state",
+        }
+    }
+}
+
+/// What the critic's target does at the 50-step limit (`time_limit`; the paper is silent).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum TimeLimit {
+    /// y = r + γV′(s_T): the limit is not a state of the task, so the value past it is
+    /// bootstrapped (Pardo et al. 2018, "Time limits in RL", for a state that does not see the
+    /// time; the only reading for pixels, whose frames do not show t).
+    #[default]
+    Bootstrap,
+    /// y = r at the limit, as at a grasp or a topple: right when the state holds t / T
+    /// (`state_time`), where the return past the limit is 0 by the task's definition.
+    Terminal,
+}
+
 /// The whole training configuration.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -111,6 +146,19 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// Worker threads for physics and CPU rendering (0 = all cores).
     pub threads: usize,
+    /// What φ is: `pixels` (the paper: φ = f(s) from the frame) or `state` (the world's true
+    /// state, [`crate::sim::state`]: the method with a perfect encoder, issue 35).
+    pub observation: Observation,
+    /// Under `observation = "state"`: whether φ holds the episode's time t / T (entry 7). Not
+    /// in the paper (its camera does not see the time).
+    pub state_time: bool,
+    /// The critic's target at a 50-step truncation: `bootstrap` (default) or `terminal`.
+    pub time_limit: TimeLimit,
+    /// Map r_int by its running minimum and maximum over the run's real transitions onto
+    /// [−1, 1], 2(r − lo)/(hi − lo) − 1 (0 until hi > lo), before any `intrinsic_centering`.
+    /// One reading of §V's "we scale the intrinsic reward to [−1, 1]"; off (false) keeps
+    /// Eq. 8's r_int ≥ 0.
+    pub intrinsic_minmax: bool,
     pub cacla: CaclaConfig,
     pub per: PerConfig,
     pub world_model: WorldModelConfig,
@@ -141,6 +189,10 @@ impl Default for TrainConfig {
             eval_every: 100,
             eval_episodes: 50,
             threads: 0,
+            observation: Observation::Pixels,
+            state_time: true,
+            time_limit: TimeLimit::Bootstrap,
+            intrinsic_minmax: false,
             cacla: CaclaConfig::default(),
             per: PerConfig::default(),
             world_model: WorldModelConfig::default(),
@@ -284,10 +336,15 @@ impl TrainConfig {
     pub fn memory(&self) -> crate::memory::Need {
         use crate::agent::replay::{LatentTransition, PER_SLOT_BYTES, PIXEL_TRANSITION_BYTES};
         let mut need = crate::memory::envs(&format!("`envs` = {}", self.envs), self.envs);
+        // Under `observation = "state"` the real transitions are latent ones (no frames).
+        let real_bytes = match self.observation {
+            Observation::Pixels => PIXEL_TRANSITION_BYTES,
+            Observation::State => std::mem::size_of::<LatentTransition>() as u64 + PER_SLOT_BYTES,
+        };
         need.add(
             format!("`pixel_buffer` = {}", self.pixel_buffer),
             self.pixel_buffer as u64,
-            PIXEL_TRANSITION_BYTES,
+            real_bytes,
         )
         .add(
             format!("`latent_buffer` = {}", self.latent_buffer),
@@ -300,6 +357,23 @@ impl TrainConfig {
             crate::memory::LEARNER_BYTES_PER_SAMPLE,
         );
         need
+    }
+
+    /// The state observation this config asks for (`observation = "state"`), or none (pixels).
+    pub fn state_spec(&self) -> Option<crate::sim::state::StateSpec> {
+        (self.observation == Observation::State).then_some(crate::sim::state::StateSpec {
+            time: self.state_time,
+        })
+    }
+
+    /// The observation of the run in `dir`, from its `config.toml` (a run without one, or one
+    /// written before `observation` existed, saw pixels).
+    pub fn state_spec_of_run(dir: &Path) -> Result<Option<crate::sim::state::StateSpec>> {
+        let p = dir.join("config.toml");
+        if !p.exists() {
+            return Ok(None);
+        }
+        Ok(Self::load(&p)?.state_spec())
     }
 
     /// The resolved config as TOML (written to `DIR/config.toml`).

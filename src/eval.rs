@@ -19,6 +19,9 @@ pub enum EvalPolicy {
         learner: Box<Learner>,
         renderer: Box<Renderer>,
         frames: Vec<u8>,
+        /// The run's state observation, when it trained on `observation = "state"` (then the
+        /// actor sees the worlds' state, not frames).
+        state: Option<crate::sim::state::StateSpec>,
     },
 }
 
@@ -32,11 +35,13 @@ impl EvalPolicy {
         device: &ComputeDevice,
     ) -> anyhow::Result<Self> {
         if let Some(dir) = spec.strip_prefix("checkpoint:") {
-            let learner = crate::run_dir::load_policy(std::path::Path::new(dir), device)?;
+            let dir = std::path::Path::new(dir);
+            let learner = crate::run_dir::load_policy(dir, device)?;
             return Ok(Self::Learned {
                 learner: Box::new(learner),
                 renderer: Box::new(Renderer::new(device, scene)?),
                 frames: Vec::new(),
+                state: crate::config::TrainConfig::state_spec_of_run(dir)?,
             });
         }
         Ok(Self::Baseline(BaselinePolicy::parse(spec, envs, seed)?))
@@ -50,9 +55,15 @@ impl EvalPolicy {
                 learner,
                 renderer,
                 frames,
+                state,
             } => {
-                env.render(renderer, frames)?;
-                let phi = learner.encode(frames)?;
+                let phi = match state {
+                    Some(spec) => env.states(*spec),
+                    None => {
+                        env.render(renderer, frames)?;
+                        learner.encode(frames)?
+                    }
+                };
                 *out = learner.act_mean(&phi)?;
             }
         }
@@ -250,6 +261,8 @@ pub struct TraceStep {
 /// a run parks. The critic is any run's networks: its own encoder maps the frame to its φ.
 pub struct Tracer {
     critic: Option<(Box<Learner>, Box<Renderer>)>,
+    /// The critic's run's state observation (`observation = "state"`): V of the worlds' state.
+    pub critic_state: Option<crate::sim::state::StateSpec>,
     frames: Vec<u8>,
     last_step: Vec<Option<u32>>,
     episode: Vec<usize>,
@@ -260,6 +273,7 @@ impl Tracer {
     pub fn new(critic: Option<(Learner, Renderer)>) -> Self {
         Self {
             critic: critic.map(|(l, r)| (Box::new(l), Box::new(r))),
+            critic_state: None,
             frames: Vec::new(),
             last_step: Vec::new(),
             episode: Vec::new(),
@@ -274,8 +288,13 @@ impl Tracer {
         self.episode.resize(n, 0);
         let values = match &mut self.critic {
             Some((learner, renderer)) => {
-                env.render(renderer, &mut self.frames)?;
-                let phi = learner.encode(&self.frames)?;
+                let phi = match self.critic_state {
+                    Some(spec) => env.states(spec),
+                    None => {
+                        env.render(renderer, &mut self.frames)?;
+                        learner.encode(&self.frames)?
+                    }
+                };
                 Some(learner.value(&phi)?)
             }
             None => None,

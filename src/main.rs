@@ -211,6 +211,10 @@ enum Cmd {
         /// Master seed (overrides the config).
         #[arg(long)]
         seed: Option<u64>,
+        /// What φ is: `pixels` (the paper) or `state` (the world's true state; overrides the
+        /// config's `observation`).
+        #[arg(long)]
+        observation: Option<lagrasp::config::Observation>,
         /// Scene file (TOML); the embedded scenes/nico_grasp.toml when absent, or with
         /// `--resume` the run's own DIR/scene.toml.
         #[arg(long)]
@@ -222,7 +226,7 @@ enum Cmd {
         out: PathBuf,
         /// Continue the run in DIR from its last checkpoint (its config.toml and scene.toml;
         /// `--episodes` may raise the target).
-        #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "variant", "envs", "seed", "out"])]
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "variant", "envs", "seed", "observation", "out"])]
         resume: Option<PathBuf>,
         /// Replace the run already in `--out` (its checkpoint and files) instead of refusing.
         #[arg(long, conflicts_with = "resume")]
@@ -280,6 +284,9 @@ enum Cmd {
         /// models and networks, on its scene.toml and config) instead of after a fill.
         #[arg(long)]
         from: Option<PathBuf>,
+        /// `train`: what φ is, `pixels` or `state` (`observation` of the config).
+        #[arg(long, default_value = "pixels")]
+        observation: lagrasp::config::Observation,
         /// `physics`: how worlds are shared among threads (`stealing` or `pinned`).
         #[arg(long, default_value = "stealing")]
         schedule: ScheduleArg,
@@ -438,8 +445,8 @@ fn main() -> Result<()> {
                 None => SceneSpec::embedded(&preset.scene)?,
             };
             eprintln!(
-                "reproduce: preset {:?}, {} runs of {} episodes, {jobs} at once, device {}, out {}",
-                preset.name,
+                "reproduce: preset {}, {} runs of {} episodes, {jobs} at once, device {}, out {}",
+                preset.name.name(),
                 preset.runs().len(),
                 preset.episodes,
                 dev.describe(),
@@ -492,6 +499,7 @@ fn main() -> Result<()> {
             episodes,
             envs,
             seed,
+            observation,
             scene,
             device,
             out,
@@ -517,6 +525,9 @@ fn main() -> Result<()> {
             if let Some(s) = seed {
                 cfg.seed = s;
             }
+            if let Some(o) = observation {
+                cfg.observation = o;
+            }
             cfg.validate().context("invalid command-line overrides")?;
             // A resumed run continues on the scene it saved, unless --scene names one (which
             // `train::run` checks against it).
@@ -527,9 +538,10 @@ fn main() -> Result<()> {
             let scene = SceneSpec::load_or_default(scene.as_deref().or(saved.as_deref()))?;
             let dev = device.resolve()?;
             eprintln!(
-                "train{}: variant {:?}, {} episodes, {} envs, seed {}, device {}, out {}",
+                "train{}: variant {}, observation {}, {} episodes, {} envs, seed {}, device {}, out {}",
                 if resume.is_some() { " (resumed)" } else { "" },
-                cfg.variant,
+                cfg.variant.name(),
+                cfg.observation.name(),
                 cfg.episodes,
                 cfg.envs,
                 cfg.seed,
@@ -678,6 +690,7 @@ fn main() -> Result<()> {
             let dev = device.resolve()?;
             let mut pol = EvalPolicy::parse(&policy, envs, common.seed, &scene, &dev)?;
             let mut noise = ActionNoise::new(noise, common.seed);
+            let critic_dir = critic.clone();
             let critic = match &critic {
                 Some(dir) => Some((
                     lagrasp::run_dir::load_policy(dir, &dev)?,
@@ -685,7 +698,15 @@ fn main() -> Result<()> {
                 )),
                 None => None,
             };
-            let mut tracer = trace.as_ref().map(|_| Tracer::new(critic));
+            let critic_state = match &critic_dir {
+                Some(dir) => lagrasp::config::TrainConfig::state_spec_of_run(dir)?,
+                None => None,
+            };
+            let mut tracer = trace.as_ref().map(|_| {
+                let mut t = Tracer::new(critic);
+                t.critic_state = critic_state;
+                t
+            });
             let t0 = std::time::Instant::now();
             let records = run_episodes_with(
                 &scene,
@@ -754,6 +775,7 @@ fn main() -> Result<()> {
             batch,
             frame_pool,
             from,
+            observation,
             schedule,
             device,
         } => {
@@ -811,6 +833,7 @@ fn main() -> Result<()> {
                             envs,
                             seed,
                             threads: t,
+                            observation,
                             ..Default::default()
                         };
                         vec![lagrasp::bench::train(

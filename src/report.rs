@@ -76,7 +76,25 @@ pub struct HeldOut {
     /// in files written before it existed, which are then evaluated again.
     #[serde(default)]
     pub parked_rate: Option<f64>,
+    /// The same placements under §V's exploration noise σ = [`HELD_OUT_NOISE`] around the
+    /// mean action (`eval --noise`): what the policy is worth as it behaves in training.
+    /// `None` in files written before it existed (2026-12-21), which are then evaluated again.
+    #[serde(default)]
+    pub noisy: Option<HeldOutNoisy>,
 }
+
+/// A held-out evaluation under exploration noise ([`HeldOut::noisy`]).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HeldOutNoisy {
+    pub sigma: f32,
+    pub success_rate: f64,
+    pub topple_rate: f64,
+    pub mean_return: f64,
+    pub parked_rate: f64,
+}
+
+/// σ of the noisy held-out evaluation (§V's exploration noise).
+pub const HELD_OUT_NOISE: f32 = 0.35;
 
 /// An episode is parked when the shoulder stays within this many degrees of its start.
 pub const PARKED_TOL_DEG: f32 = 1.0;
@@ -90,7 +108,11 @@ pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
     if let Ok(text) = std::fs::read_to_string(&file) {
         let h: HeldOut =
             serde_json::from_str(&text).with_context(|| format!("invalid {}", file.display()))?;
-        if h.seed == HELD_OUT_SEED && h.episodes == episodes && h.parked_rate.is_some() {
+        if h.seed == HELD_OUT_SEED
+            && h.episodes == episodes
+            && h.parked_rate.is_some()
+            && h.noisy.is_some()
+        {
             return Ok(Some(h));
         }
     }
@@ -105,20 +127,37 @@ pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
         learner: Box::new(learner),
         renderer: Box::new(crate::render::Renderer::new(&device, &scene)?),
         frames: Vec::new(),
+        state: crate::config::TrainConfig::state_spec_of_run(dir)?,
     };
-    let mut tracer = crate::eval::Tracer::new(None);
-    let rec = crate::eval::run_episodes_with(&scene, episodes, 8, HELD_OUT_SEED, 0, |env, out| {
-        policy.act(env, out)?;
-        tracer.record(env, out)
-    })?;
-    let e = crate::eval::EvalSummary::from_records(&rec);
+    // The mean action, then the same placements under σ = 0.35 (one seeded noise stream).
+    let mut eval_at = |sigma: f32| -> Result<(crate::eval::EvalSummary, f64)> {
+        let mut tracer = crate::eval::Tracer::new(None);
+        let mut noise = crate::eval::ActionNoise::new(sigma, HELD_OUT_SEED);
+        let rec =
+            crate::eval::run_episodes_with(&scene, episodes, 8, HELD_OUT_SEED, 0, |env, out| {
+                policy.act(env, out)?;
+                noise.apply(out);
+                tracer.record(env, out)
+            })?;
+        let parked = tracer.parked_share(&rec, PARKED_TOL_DEG);
+        Ok((crate::eval::EvalSummary::from_records(&rec), parked))
+    };
+    let (e, parked) = eval_at(0.0)?;
+    let (noisy, noisy_parked) = eval_at(HELD_OUT_NOISE)?;
     let h = HeldOut {
         seed: HELD_OUT_SEED,
         episodes,
         success_rate: e.success_rate,
         topple_rate: e.topple_rate,
         mean_return: e.mean_return,
-        parked_rate: Some(tracer.parked_share(&rec, PARKED_TOL_DEG)),
+        parked_rate: Some(parked),
+        noisy: Some(HeldOutNoisy {
+            sigma: HELD_OUT_NOISE,
+            success_rate: noisy.success_rate,
+            topple_rate: noisy.topple_rate,
+            mean_return: noisy.mean_return,
+            parked_rate: noisy_parked,
+        }),
     };
     crate::checkpoint::write_atomic(&file, serde_json::to_string_pretty(&h)?.as_bytes())?;
     Ok(Some(h))
@@ -581,8 +620,8 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
          episode | r_int per step | imagined per step | rollout depth: mean, reaching D_max | \
          ITM nodes at the end | live φ units at the end | φ spread (latent_cv) at the end | \
          latent critic loss at the end | mean action at the end: success (return) | \
-         held-out: success (return), parked |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+         held-out: success (return), parked | held-out σ = 0.35: success, topple, parked |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (_, group) in group(runs) {
         for r in group {
@@ -619,8 +658,16 @@ pub fn runs_table(runs: &[Run], window: usize) -> String {
                     h.mean_return
                 )
             });
+            let noisy = r.held_out.and_then(|h| h.noisy).map_or("—".into(), |h| {
+                format!(
+                    "{:.0}%, {:.0}%, {:.0}%",
+                    100.0 * h.success_rate,
+                    100.0 * h.topple_rate,
+                    100.0 * h.parked_rate
+                )
+            });
             t.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {depth} | {} | {live} | {cv} | {lc} | {greedy} | {held} |\n",
+                "| {} | {:.3} | {:.3} | {:.0}% | {:.0}% | {:.1} | {:.3} | {:.2} | {depth} | {} | {live} | {cv} | {lc} | {greedy} | {held} | {noisy} |\n",
                 r.dir.file_name().map_or_else(
                     || r.dir.display().to_string(),
                     |f| f.to_string_lossy().into_owned()
@@ -888,6 +935,13 @@ mod tests {
                 topple_rate: 0.1,
                 mean_return: 2.25,
                 parked_rate: Some(0.35),
+                noisy: Some(HeldOutNoisy {
+                    sigma: HELD_OUT_NOISE,
+                    success_rate: 0.3,
+                    topple_rate: 0.2,
+                    mean_return: 1.0,
+                    parked_rate: 0.1,
+                }),
             }),
         };
         // `run` in `dir`, with every episode's rollout counts set to `rollouts`.
@@ -914,9 +968,9 @@ mod tests {
         assert_eq!(
             rows,
             [
-                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25), 35% |",
-                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | — | 3 | — | — | — | — | — |",
-                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25), 35% |",
+                "| la-d7-s1 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | 4.00, 40% | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25), 35% | 30%, 20%, 10% |",
+                "| la-d7-s2 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | — | 3 | — | — | — | — | — | — |",
+                "| la-d7-s3 | 0.000 | 0.000 | 50% | 50% | 5.0 | 0.500 | 2.00 | no rollouts | 3 | 5 | 1.23e-2 | 697.250 | 62% (+3.50) | 40% (+2.25), 35% | 30%, 20%, 10% |",
             ]
         );
     }

@@ -35,6 +35,21 @@ pub enum PresetName {
     Cpu,
     /// A minute end to end: plumbing, not learning.
     Smoke,
+    /// §V's protocol with a perfect encoder (`observation = "state"`, issue 35): 10K episodes,
+    /// the five test seeds of protocol v8 (docs/protocol-v8.md), minutes a run.
+    State,
+}
+
+impl PresetName {
+    /// The name the user types (`--preset NAME`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Cpu => "cpu",
+            Self::Smoke => "smoke",
+            Self::State => "state",
+        }
+    }
 }
 
 /// A protocol: the runs to make and how to smooth their curves.
@@ -43,8 +58,12 @@ pub struct Preset {
     pub name: PresetName,
     /// Episodes per run.
     pub episodes: usize,
-    /// Seeds per (variant, D_max): 1, 2, ... K.
+    /// Seeds per (variant, D_max): `first_seed`, `first_seed` + 1, ... (K of them).
     pub seeds: usize,
+    /// The first seed (1 unless the protocol names others: protocol v8's test seeds are
+    /// 101-105, its development seeds 1-3). Folders written before this field existed ran 1..K.
+    #[serde(default = "default_first_seed")]
+    pub first_seed: u64,
     /// D_max of Table I's static and LA runs (§V: 7).
     pub d_max: usize,
     /// D_max values of Fig. 5 (LA only; `d_max` is shared with the Table I runs).
@@ -67,6 +86,10 @@ pub struct Preset {
     pub base: TrainConfig,
 }
 
+fn default_first_seed() -> u64 {
+    1
+}
+
 fn default_scene_name() -> String {
     "nico_grasp".into()
 }
@@ -81,6 +104,7 @@ impl Preset {
             PresetName::Paper => Self::paper(),
             PresetName::Cpu => Self::cpu(),
             PresetName::Smoke => Self::smoke(),
+            PresetName::State => Self::state(),
         }
     }
 
@@ -91,6 +115,7 @@ impl Preset {
             name: PresetName::Paper,
             episodes: 10_000,
             seeds: 5,
+            first_seed: 1,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
             fig5_seeds: None,
@@ -155,6 +180,7 @@ impl Preset {
             name: PresetName::Cpu,
             episodes: 800,
             seeds: 3,
+            first_seed: 1,
             d_max: 7,
             fig5_d_max: vec![1, 2, 7, 10],
             fig5_seeds: Some(1),
@@ -185,6 +211,7 @@ impl Preset {
             name: PresetName::Smoke,
             episodes: 4,
             seeds: 2,
+            first_seed: 1,
             d_max: 7,
             fig5_d_max: vec![1, 7],
             fig5_seeds: None,
@@ -195,11 +222,32 @@ impl Preset {
         }
     }
 
+    /// §V's protocol from the state (issue 35; protocol v8, docs/protocol-v8.md): 10K episodes,
+    /// test seeds 101-105, the three variants at D_max 7 and Fig. 5's D_max 1, 2 and 10 for
+    /// every seed, a 250-episode moving average, as [`Preset::paper`]; the config is
+    /// [`state_config`]'s, fixed on the development seeds before any test run.
+    pub fn state() -> Self {
+        Self {
+            name: PresetName::State,
+            episodes: 10_000,
+            seeds: 5,
+            first_seed: 101,
+            d_max: 7,
+            fig5_d_max: vec![1, 2, 7, 10],
+            fig5_seeds: None,
+            smoothing: 250,
+            convergence_window: 100,
+            scene: REPRODUCTION_SCENE.into(),
+            base: state_config(),
+        }
+    }
+
     /// Every run of the protocol: Table I's three variants at `d_max` for every seed, seed by
     /// seed, then Fig. 5's other D_max values for LA, for seeds 1..=`fig5_seeds`. A
     /// reproduction stopped part way has whole seeds of Table I first.
     pub fn runs(&self) -> Vec<RunSpec> {
-        let seeds = 1..=self.seeds as u64;
+        let first = self.first_seed;
+        let seeds = first..first + self.seeds as u64;
         let table1 = seeds.clone().flat_map(|seed| {
             [
                 ImaginationKind::None,
@@ -212,7 +260,8 @@ impl Preset {
                 seed,
             })
         });
-        let fig5_seeds = 1..=self.fig5_seeds.unwrap_or(self.seeds).min(self.seeds) as u64;
+        let fig5_seeds =
+            first..first + self.fig5_seeds.unwrap_or(self.seeds).min(self.seeds) as u64;
         let fig5 = fig5_seeds.flat_map(|seed| {
             self.fig5_d_max
                 .iter()
@@ -305,6 +354,28 @@ impl Preset {
         c
     }
 }
+
+/// The config of protocol v8's state runs ([`Preset::state`]; docs/protocol-v8.md gives each
+/// value that differs from the paper and the development-seed probe that chose it):
+/// - `observation = "state"` with the time t / T in φ, and the 50-step limit terminal for the
+///   critic (`time_limit`): the state determines the return, so no value is bootstrapped
+///   past the end of the task;
+/// - e_max = 0.05 on the squared distance in the state's unit-range space (the paper's 6.0 is
+///   in its latent's units; in this space a 20° shoulder step is ≈ 0.25);
+/// - the rest as the paper (§V), TrainConfig's defaults.
+pub fn state_config() -> TrainConfig {
+    let mut c = TrainConfig {
+        observation: crate::config::Observation::State,
+        state_time: true,
+        time_limit: crate::config::TimeLimit::Terminal,
+        ..TrainConfig::default()
+    };
+    c.world_model.e_max = STATE_E_MAX;
+    c
+}
+
+/// e_max of the state observation's space ([`state_config`]).
+pub const STATE_E_MAX: f32 = 0.05;
 
 /// One training run of a protocol.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -435,13 +506,13 @@ pub fn reproduce(
             toml::from_str(&text).with_context(|| format!("invalid {}", saved.display()))?;
         anyhow::ensure!(
             old.same_protocol(&preset),
-            "{} holds runs of another protocol (the {:?} preset, {} episodes, as saved in \
-             preset.toml); this call asks for {:?} ({} episodes) or changed its settings: use \
+            "{} holds runs of another protocol (the {} preset, {} episodes, as saved in \
+             preset.toml); this call asks for {} ({} episodes) or changed its settings: use \
              another --out",
             out.display(),
-            old.name,
+            old.name.name(),
             old.episodes,
-            preset.name,
+            preset.name.name(),
             preset.episodes
         );
     }

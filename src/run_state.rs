@@ -148,6 +148,8 @@ pub struct TrainerState<'a> {
     pub world_model: Cow<'a, WorldModel>,
     pub imagination: Cow<'a, Imagination>,
     pub b_pixel: Cow<'a, PixelReplay>,
+    /// The real transitions as latent ones under `observation = "state"` (empty otherwise).
+    pub b_real: Cow<'a, LatentReplay>,
     pub b_latent: Cow<'a, LatentReplay>,
     pub action_rng: Cow<'a, Pcg64>,
     pub replay_rng: Cow<'a, Pcg64>,
@@ -186,8 +188,12 @@ impl TrainerState<'_> {
     /// later indexes past an array, loops without end or allocates wildly.
     pub fn check(&self, cfg: &TrainConfig) -> Result<()> {
         let n = cfg.envs;
+        let frames = match cfg.observation {
+            crate::config::Observation::Pixels => n * FRAME_LEN,
+            crate::config::Observation::State => 0,
+        };
         anyhow::ensure!(
-            self.env.len() == n && self.frames.len() == n * FRAME_LEN && self.running.len() == n,
+            self.env.len() == n && self.frames.len() == frames && self.running.len() == n,
             "it holds {} worlds, {} frames and {} episode totals for {n} environments",
             self.env.len(),
             self.frames.len() / FRAME_LEN,
@@ -203,6 +209,8 @@ impl TrainerState<'_> {
         );
         anyhow::ensure!(
             self.b_pixel.per.capacity() == cfg.pixel_buffer
+                && self.b_real.per.capacity() == cfg.pixel_buffer
+                && self.b_real.per.config() == &cfg.per
                 && self.b_latent.per.capacity() == cfg.latent_buffer
                 && self.b_pixel.per.config() == &cfg.per
                 && self.b_latent.per.config() == &cfg.per,

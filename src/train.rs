@@ -30,7 +30,7 @@ use rand_pcg::Pcg64;
 use crate::agent::cacla::{Frames, LatentBatch, PixelBatch};
 use crate::agent::learner::{Learner, LearnerBackend};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
-use crate::config::{TargetUpdates, TrainConfig};
+use crate::config::{TargetUpdates, TimeLimit, TrainConfig};
 use crate::gpu::ComputeDevice;
 use crate::imagination::{Imagination, ImaginationKind, ImaginedTransition};
 use crate::render::{Renderer, FRAME_LEN};
@@ -85,6 +85,10 @@ pub struct Trainer {
     /// that changed (not checkpointed: a resumed run uploads them all).
     gpu_models: Option<GpuLocalModels>,
     b_pixel: PixelReplay,
+    /// Under `observation = "state"`, B_pixel's place: the real transitions as latent ones,
+    /// for the critic head's update that stands in for Eq. 5 (capacity `pixel_buffer`; empty
+    /// under `pixels`).
+    b_real: LatentReplay,
     b_latent: LatentReplay,
     /// Draws the behaviour's actions (uniform during `random_steps`, then the Gaussian noise),
     /// and nothing else: every variant of a seed acts on the same random numbers (common
@@ -92,8 +96,11 @@ pub struct Trainer {
     action_rng: Pcg64,
     /// Draws PER's minibatches.
     replay_rng: Pcg64,
-    /// s_t of every environment, `[N, 3, 32, 64]` u8.
+    /// s_t of every environment, `[N, 3, 32, 64]` u8 (empty under `observation = "state"`).
     frames: Vec<u8>,
+    /// φ_t of every environment under `observation = "state"` (empty under `pixels`): the
+    /// worlds' state observations, recomputed from the restored worlds on resume.
+    states: Vec<Latent>,
     running: Vec<Running>,
     r_int_baseline: IntrinsicBaseline,
     /// Update budgets carried over between steps (fractional ratios).
@@ -126,7 +133,8 @@ impl Trainer {
             .context("the config asks for more memory than there is")?;
         let n = cfg.envs;
         let threads = crate::sim::threads_or_all(cfg.threads);
-        let env = VecEnv::new(scene, n, cfg.seed, threads)?;
+        let mut env = VecEnv::new(scene, n, cfg.seed, threads)?;
+        env.state_spec = cfg.state_spec();
         let mut renderer = Renderer::new(device, scene)?;
         let mut nets = Learner::initial_networks(&cfg.cacla, cfg.seed);
         nets.init_latent_bias(cfg.latent_bias_init);
@@ -137,10 +145,15 @@ impl Trainer {
         )?;
         let world_model = WorldModel::new(cfg.world_model.clone(), cfg.seed)?;
         let imagination = Imagination::new(cfg.variant, &cfg.world_model, n, cfg.seed);
-        let mut frames = Vec::new();
-        env.render(&mut renderer, &mut frames)?;
+        let (mut frames, mut states) = (Vec::new(), Vec::new());
+        match env.state_spec {
+            None => env.render(&mut renderer, &mut frames)?,
+            Some(spec) => states = env.states(spec),
+        }
         Ok(Self {
             b_pixel: PixelReplay::new(cfg.pixel_buffer, cfg.per.clone()),
+            b_real: LatentReplay::new(cfg.pixel_buffer, cfg.per.clone()),
+            states,
             b_latent: LatentReplay::new(cfg.latent_buffer, cfg.per.clone()),
             action_rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 0)),
             replay_rng: Pcg64::seed_from_u64(env_seed(cfg.seed ^ TRAINER_SEED_SALT, 1)),
@@ -184,6 +197,7 @@ impl Trainer {
             world_model: Cow::Borrowed(&self.world_model),
             imagination: Cow::Borrowed(&self.imagination),
             b_pixel: Cow::Borrowed(&self.b_pixel),
+            b_real: Cow::Borrowed(&self.b_real),
             b_latent: Cow::Borrowed(&self.b_latent),
             action_rng: Cow::Borrowed(&self.action_rng),
             replay_rng: Cow::Borrowed(&self.replay_rng),
@@ -224,8 +238,10 @@ impl Trainer {
         // The buffers and networks are in memory already (decoded within the file's length);
         // `VecEnv::restore` checks the worlds it is about to build.
         let threads = crate::sim::threads_or_all(cfg.threads);
-        let env = VecEnv::restore(scene, &st.env, threads)
+        let mut env = VecEnv::restore(scene, &st.env, threads)
             .with_context(|| format!("cannot restore the worlds of {}", path.display()))?;
+        env.state_spec = cfg.state_spec();
+        let states = env.state_spec.map_or(Vec::new(), |spec| env.states(spec));
         let renderer = Renderer::new(device, scene)?;
         let backend = LearnerBackend::for_device(device)?;
         let learner = Learner::from_state(cfg.cacla.clone(), &backend, st.learner)
@@ -238,6 +254,8 @@ impl Trainer {
             imagination: st.imagination.into_owned(),
             gpu_models: gpu_models(device, &cfg)?,
             b_pixel: st.b_pixel.into_owned(),
+            b_real: st.b_real.into_owned(),
+            states,
             b_latent: st.b_latent.into_owned(),
             action_rng: st.action_rng.into_owned(),
             replay_rng: st.replay_rng.into_owned(),
@@ -266,6 +284,7 @@ impl Trainer {
     /// drawn, so the training that follows is the same with or without it.
     pub fn greedy_eval(&mut self, scene: &SceneSpec) -> Result<crate::eval::EvalSummary> {
         let (learner, renderer) = (&self.learner, &mut self.renderer);
+        let spec = self.cfg.state_spec();
         let mut frames = Vec::new();
         let records = crate::eval::run_episodes_with(
             scene,
@@ -274,8 +293,14 @@ impl Trainer {
             EVAL_SEED,
             crate::sim::threads_or_all(self.cfg.threads),
             |env, out| {
-                env.render(renderer, &mut frames)?;
-                *out = learner.act_mean(&learner.encode(&frames)?)?;
+                let phi = match spec {
+                    Some(spec) => env.states(spec),
+                    None => {
+                        env.render(renderer, &mut frames)?;
+                        learner.encode(&frames)?
+                    }
+                };
+                *out = learner.act_mean(&phi)?;
                 Ok(())
             },
         )?;
@@ -299,8 +324,12 @@ impl Trainer {
             *stage += (now - clock).as_secs_f64();
             clock = now;
         };
-        // 1. φ_t = f(s_t).
-        let phi = self.learner.encode(&self.frames)?;
+        // 1. φ_t = f(s_t), or the worlds' state under `observation = "state"`.
+        let spec = self.env.state_spec;
+        let phi = match spec {
+            Some(_) => self.states.clone(),
+            None => self.learner.encode(&self.frames)?,
+        };
         self.losses.step_latents(&phi);
 
         // 2. a_t = clip(Ac(φ_t) + N(0, σ²)), or uniform during the first `random_steps`.
@@ -322,10 +351,12 @@ impl Trainer {
         self.env.step(&actions, &mut outs);
         lap(&mut self.stages.physics);
         let mut next_frames = Vec::new();
-        self.env.render(&mut self.renderer, &mut next_frames)?;
+        if spec.is_none() {
+            self.env.render(&mut self.renderer, &mut next_frames)?;
+        }
         // s_{t+1} is `next_frames` unless an episode ended: then a copy with its final frame.
         let mut s_next = std::borrow::Cow::Borrowed(&next_frames[..]);
-        if outs.iter().any(|o| o.done) {
+        if spec.is_none() && outs.iter().any(|o| o.done) {
             let mut finals = Vec::new();
             self.env.render_final(&mut self.renderer, &mut finals)?;
             let s = s_next.to_mut();
@@ -338,11 +369,21 @@ impl Trainer {
         }
 
         lap(&mut self.stages.render);
-        // 4. φ_{t+1}; the world model's update and r_int (Eq. 6-8).
-        let phi_next = self.learner.encode(&s_next)?;
+        // 4. φ_{t+1} (under `state`: the worlds' state after the step, before any reset); the
+        //    world model's update and r_int (Eq. 6-8).
+        let phi_next = match spec {
+            Some(_) => outs.iter().map(|o| o.state).collect(),
+            None => self.learner.encode(&s_next)?,
+        };
         lap(&mut self.stages.encode);
         let r_ext: Vec<f32> = outs.iter().map(|o| o.reward).collect();
         let terminal: Vec<bool> = outs.iter().map(|o| o.terminal).collect();
+        // What the critic's targets take as terminal: the absorbing ends, and the time limit
+        // too under `time_limit = "terminal"`.
+        let stored_terminal: Vec<bool> = outs
+            .iter()
+            .map(|o| o.terminal || (o.done && self.cfg.time_limit == TimeLimit::Terminal))
+            .collect();
         let report = self.world_model.observe(&StepInputs {
             phi: &phi,
             action: &actions,
@@ -355,26 +396,35 @@ impl Trainer {
 
         // 5. Store the real transitions, r = r_ext + w·r_int.
         for e in 0..n {
+            let mut r_int = report.r_int[e];
+            if self.cfg.intrinsic_minmax {
+                r_int = self.r_int_baseline.min_max(r_int);
+            }
             let r_int = self
                 .r_int_baseline
-                .centre(report.r_int[e], self.cfg.intrinsic_centering);
+                .centre(r_int, self.cfg.intrinsic_centering);
             let r = r_ext[e] + self.cfg.intrinsic_weight * r_int;
-            let fr = e * FRAME_LEN..(e + 1) * FRAME_LEN;
-            self.b_pixel.push(
-                &self.frames[fr.clone()],
-                actions[e],
-                r,
-                &s_next[fr],
-                terminal[e],
-            );
-            self.b_latent.push(LatentTransition {
+            let real = LatentTransition {
                 phi: phi[e],
                 a: actions[e],
                 r,
                 phi_next: phi_next[e],
-                terminal: terminal[e],
+                terminal: stored_terminal[e],
                 imagined: false,
-            });
+            };
+            if spec.is_some() {
+                self.b_real.push(real);
+            } else {
+                let fr = e * FRAME_LEN..(e + 1) * FRAME_LEN;
+                self.b_pixel.push(
+                    &self.frames[fr.clone()],
+                    actions[e],
+                    r,
+                    &s_next[fr],
+                    stored_terminal[e],
+                );
+            }
+            self.b_latent.push(real);
             self.running[e].int_return += report.r_int[e];
         }
 
@@ -446,12 +496,15 @@ impl Trainer {
         // 7. Network updates at the configured ratios per real transition (Algorithm 2 lines
         //    18-19), once a buffer holds `learning_starts` transitions; nothing accrues before.
         //    Then line 20: one target update per real transition.
-        let learning = self.b_pixel.len() >= self.cfg.learning_starts;
+        let learning = self.b_pixel.len().max(self.b_real.len()) >= self.cfg.learning_starts;
         if learning {
             self.ae_budget += n as f64 * self.cfg.ae_updates_per_transition;
             while self.ae_budget >= 1.0 {
                 self.ae_budget -= 1.0;
-                self.pixel_update()?;
+                match spec {
+                    None => self.pixel_update()?,
+                    Some(_) => self.real_critic_update()?,
+                }
             }
         }
         if self.b_latent.len() >= self.cfg.learning_starts {
@@ -492,8 +545,33 @@ impl Trainer {
                 self.episodes += 1;
             }
         }
-        self.frames = next_frames;
+        match spec {
+            None => self.frames = next_frames,
+            Some(spec) => self.states = self.env.states(spec),
+        }
         Ok(rows)
+    }
+
+    /// `observation = "state"`'s Eq. 5 update: the critic head alone on a prioritized
+    /// minibatch of the real transitions (no encoder, no decoder; `rec_loss` 0).
+    fn real_critic_update(&mut self) -> Result<()> {
+        let mut s = Sample::default();
+        let beta = self.beta();
+        self.b_real
+            .per
+            .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
+        let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| self.b_real.get(i)).collect();
+        let b = LatentColumns::of(&ts);
+        let st = self
+            .learner
+            .critic_update(&b.batch(&s.weight))
+            .with_context(|| format!("critic update after {} env steps", self.env_steps))?;
+        for (&i, &d) in s.index.iter().zip(&st.td_error) {
+            self.b_real.per.update(i, d);
+        }
+        self.update_target_after_update();
+        self.losses.pixel_update(st.rec_loss, st.critic_loss);
+        Ok(())
     }
 
     /// One Eq. 5 update on a prioritized minibatch of B_pixel; new priorities |δ|.
@@ -537,21 +615,10 @@ impl Trainer {
             .per
             .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
         let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| self.b_latent.get(i)).collect();
-        let phi: Vec<Latent> = ts.iter().map(|t| t.phi).collect();
-        let phi_next: Vec<Latent> = ts.iter().map(|t| t.phi_next).collect();
-        let a: Vec<[f32; 2]> = ts.iter().map(|t| t.a).collect();
-        let r: Vec<f32> = ts.iter().map(|t| t.r).collect();
-        let term: Vec<bool> = ts.iter().map(|t| t.terminal).collect();
+        let b = LatentColumns::of(&ts);
         let st = self
             .learner
-            .latent_update(&LatentBatch {
-                phi: &phi,
-                phi_next: &phi_next,
-                a: &a,
-                r: &r,
-                terminal: &term,
-                weight: &s.weight,
-            })
+            .latent_update(&b.batch(&s.weight))
             .with_context(|| format!("latent update after {} env steps", self.env_steps))?;
         for (&i, &d) in s.index.iter().zip(&st.td_error) {
             self.b_latent.per.update(i, d);
@@ -585,9 +652,20 @@ impl Trainer {
         }
     }
 
-    /// Transitions in B_pixel.
+    /// Real transitions in B_pixel (under `observation = "state"`: in its latent stand-in).
     pub fn pixel_len(&self) -> usize {
-        self.b_pixel.len()
+        self.b_pixel.len().max(self.b_real.len())
+    }
+
+    /// B_latent: the real transitions of each lockstep in environment order, then its
+    /// imagined ones (tests read what a run stores).
+    pub fn b_latent(&self) -> &LatentReplay {
+        &self.b_latent
+    }
+
+    /// The N environments.
+    pub fn env(&self) -> &VecEnv {
+        &self.env
     }
 
     /// Transitions in B_latent (real and imagined).
@@ -598,6 +676,38 @@ impl Trainer {
     /// Seconds of training so far (over every process of a resumed run).
     pub fn wall_s(&self) -> f64 {
         self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+}
+
+/// A latent minibatch's columns, gathered from its transitions.
+struct LatentColumns {
+    phi: Vec<Latent>,
+    phi_next: Vec<Latent>,
+    a: Vec<[f32; 2]>,
+    r: Vec<f32>,
+    terminal: Vec<bool>,
+}
+
+impl LatentColumns {
+    fn of(ts: &[&LatentTransition]) -> Self {
+        Self {
+            phi: ts.iter().map(|t| t.phi).collect(),
+            phi_next: ts.iter().map(|t| t.phi_next).collect(),
+            a: ts.iter().map(|t| t.a).collect(),
+            r: ts.iter().map(|t| t.r).collect(),
+            terminal: ts.iter().map(|t| t.terminal).collect(),
+        }
+    }
+
+    fn batch<'a>(&'a self, weight: &'a [f32]) -> LatentBatch<'a> {
+        LatentBatch {
+            phi: &self.phi,
+            phi_next: &self.phi_next,
+            a: &self.a,
+            r: &self.r,
+            terminal: &self.terminal,
+            weight,
+        }
     }
 }
 

@@ -158,6 +158,15 @@ impl BurnLearner {
 
     /// One latent step: the critic head on (φ, r, φ′) and CACLA's actor step where δ > 0.
     pub fn latent_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
+        self.latent_step(b, true)
+    }
+
+    /// The critic head's step alone (`observation = "state"`'s Eq. 5 update).
+    pub fn critic_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
+        self.latent_step(b, false)
+    }
+
+    fn latent_step(&mut self, b: &LatentBatch, actor: bool) -> Result<UpdateStats> {
         let inner = self.device.clone().inner();
         let v_next = self
             .target
@@ -180,7 +189,9 @@ impl BurnLearner {
         self.net = self.net_opt.step(self.cfg.lr_critic, self.net.clone(), g);
 
         // CACLA (Eq. 4): if δ > 0, move Ac(φ) toward the action taken.
-        let pos: Vec<usize> = (0..td_error.len()).filter(|&i| td_error[i] > 0.0).collect();
+        let pos: Vec<usize> = (0..td_error.len())
+            .filter(|&i| actor && td_error[i] > 0.0)
+            .collect();
         let mut actor_loss = 0.0;
         if !pos.is_empty() {
             let phi_p: Vec<[f32; LATENT]> = pos.iter().map(|&i| b.phi[i]).collect();

@@ -1557,6 +1557,16 @@ impl CpuLearner {
 
     /// One latent step: the critic head on (φ, r, φ′) and CACLA's actor step where δ > 0.
     pub fn latent_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
+        self.latent_step(b, true)
+    }
+
+    /// The critic head's step alone on (φ, r, φ′), no actor step: `observation = "state"`'s
+    /// Eq. 5 update, on real transitions.
+    pub fn critic_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
+        self.latent_step(b, false)
+    }
+
+    fn latent_step(&mut self, b: &LatentBatch, actor: bool) -> Result<UpdateStats> {
         let n = b.r.len();
         let y = self.td_targets(b.phi_next, b.r, b.terminal);
         // Gradients of the critic head only (laid out from CRITIC_BASE).
@@ -1592,7 +1602,7 @@ impl CpuLearner {
 
         // CACLA (Eq. 4): where δ > 0, regress Ac(φ) toward the action taken (mean squared error
         // over the positive rows and both outputs).
-        let pos: Vec<usize> = (0..n).filter(|&i| td_error[i] > 0.0).collect();
+        let pos: Vec<usize> = (0..n).filter(|&i| actor && td_error[i] > 0.0).collect();
         let mut actor_loss = 0.0;
         if !pos.is_empty() {
             let mut ga = vec![0.0f32; ACTOR_OFF[4]];

@@ -165,6 +165,15 @@ impl Learner {
         }
     }
 
+    /// The critic head's step alone on (φ, r, φ′): `observation = "state"`'s Eq. 5 update (no
+    /// encoder, no decoder), on real transitions.
+    pub fn critic_update(&mut self, b: &LatentBatch) -> Result<UpdateStats> {
+        match self {
+            Self::Cpu(l) => l.critic_update(b),
+            Self::Burn(l) => l.critic_update(b),
+        }
+    }
+
     /// θ′ ← τθ + (1−τ)θ′ for the target copy (all of it; only f′ and V′ are read).
     pub fn update_target(&mut self) {
         match self {

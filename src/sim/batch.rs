@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+use super::state::{StateObs, StateSpec};
 use super::world::{GraspWorld, StepOutcome, WorldSnapshot};
 use crate::render::{cpu::CpuRenderer, Primitive, Renderer, FRAME_LEN};
 use crate::scene::SceneSpec;
@@ -46,6 +47,9 @@ pub struct VecEnv {
     per_env: usize,
     /// How worlds are shared among threads (see [`Schedule`]).
     pub schedule: Schedule,
+    /// When set, every step fills [`StepOutcome::state`] with the world's state observation
+    /// after the step, before the reset (`observation = "state"`).
+    pub state_spec: Option<StateSpec>,
 }
 
 /// How [`VecEnv::step`] shares the worlds among its threads. Results are bit-identical either way.
@@ -82,6 +86,7 @@ impl VecEnv {
             pool,
             per_env,
             schedule: Schedule::default(),
+            state_spec: None,
         };
         env.refresh_primitives();
         Ok(env)
@@ -152,12 +157,16 @@ impl VecEnv {
         out.clear();
         out.resize(self.worlds.len(), StepOutcome::default());
         let per = self.per_env;
+        let spec = self.state_spec;
         let step_chunk = |ws: &mut [GraspWorld],
                           acts: &[[f32; 2]],
                           outs: &mut [StepOutcome],
                           fin: &mut [Primitive]| {
             for (k, (w, a)) in ws.iter_mut().zip(acts).enumerate() {
-                let o = w.step(*a);
+                let mut o = w.step(*a);
+                if let Some(spec) = spec {
+                    o.state = super::state::observe(w, spec);
+                }
                 if o.done {
                     w.primitives(&mut fin[k * per..(k + 1) * per]);
                     w.reset();
@@ -204,6 +213,14 @@ impl VecEnv {
             }
         }
         self.refresh_primitives();
+    }
+
+    /// Every world's state observation now (after any reset: each episode's current state).
+    pub fn states(&self, spec: StateSpec) -> Vec<StateObs> {
+        self.worlds
+            .iter()
+            .map(|w| super::state::observe(w, spec))
+            .collect()
     }
 
     /// Every world's [`WorldSnapshot`] (for checkpoints).

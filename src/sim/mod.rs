@@ -5,6 +5,7 @@
 //! [`crate::render::Primitive`]s.
 
 pub mod batch;
+pub mod state;
 pub mod world;
 
 pub use batch::{env_seed, threads_or_all, Schedule, VecEnv};

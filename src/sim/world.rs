@@ -45,6 +45,10 @@ pub struct StepOutcome {
     pub episode_steps: u32,
     /// Sum of r_ext over the episode so far, this step included.
     pub episode_return: f32,
+    /// The state observation after the step, before any reset ([`crate::sim::state`]; the
+    /// final observation s_{t+1} where the episode ended). Filled by [`crate::sim::VecEnv`]
+    /// when its worlds report state; zeros otherwise.
+    pub state: crate::sim::state::StateObs,
 }
 
 /// The phase of an agent step a physics step belongs to (for [`TraceRow`]).
@@ -128,6 +132,8 @@ pub struct GraspWorld {
     episode_glass: (f32, f32),
     /// The actions of this episode so far (a snapshot replays them).
     episode_actions: Vec<[f32; 2]>,
+    /// The hand's command: closed (true) or open (the state observation's entry 5).
+    hand_closed: bool,
 }
 
 /// What it takes to rebuild a world exactly, mid-episode: the episode's glass position and its
@@ -192,6 +198,7 @@ impl GraspWorld {
             trace: None,
             episode_glass: (glass_deg, radius),
             episode_actions: Vec::new(),
+            hand_closed: false,
         }
     }
 
@@ -240,6 +247,7 @@ impl GraspWorld {
         self.t = 0;
         self.episode_return = 0.0;
         self.episodes += 1;
+        self.hand_closed = false;
     }
 
     pub fn scene(&self) -> &SceneSpec {
@@ -249,6 +257,11 @@ impl GraspWorld {
     /// Agent steps taken in the current episode.
     pub fn episode_steps(&self) -> u32 {
         self.t
+    }
+
+    /// Whether the hand's last command closed it (it opens again after a failed check).
+    pub fn hand_closed(&self) -> bool {
+        self.hand_closed
     }
 
     /// Records every physics step into a trace from now on (`None` turns it off).
@@ -384,6 +397,7 @@ impl GraspWorld {
 
     /// Opens or closes all fingers together (one command for the whole hand).
     fn set_hand(&mut self, closed: bool) {
+        self.hand_closed = closed;
         let h = &self.scene.hand;
         for i in 0..3 {
             let s = self.parts.finger_close_sign[i];

@@ -161,9 +161,32 @@ pub fn intrinsic_reward(
 pub struct IntrinsicBaseline {
     mean: f64,
     seen: u64,
+    /// The least and the greatest r_int seen (`TrainConfig::intrinsic_minmax`).
+    lo: f32,
+    hi: f32,
+    range_seen: bool,
 }
 
 impl IntrinsicBaseline {
+    /// r_int mapped onto [−1, 1] by the running minimum and maximum, this value included:
+    /// 2(r − lo)/(hi − lo) − 1, and 0 while hi = lo (`intrinsic_minmax`).
+    pub fn min_max(&mut self, r_int: f32) -> f32 {
+        if !r_int.is_finite() {
+            return r_int;
+        }
+        if self.range_seen {
+            self.lo = self.lo.min(r_int);
+            self.hi = self.hi.max(r_int);
+        } else {
+            (self.lo, self.hi, self.range_seen) = (r_int, r_int, true);
+        }
+        if self.hi > self.lo {
+            2.0 * (r_int - self.lo) / (self.hi - self.lo) - 1.0
+        } else {
+            0.0
+        }
+    }
+
     /// r_int − b, with b the mean before this transition; then b takes r_int in. `k = 0`: r_int.
     pub fn centre(&mut self, r_int: f32, k: u64) -> f32 {
         if k == 0 {
@@ -278,5 +301,19 @@ mod tests {
         assert!((b.mean - 0.3).abs() < 1e-6);
         assert!((b.centre(0.9, 2) - (0.9 - 0.3)).abs() < 1e-7);
         assert!((b.mean - 0.6).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_min_max_reading_maps_the_range_seen_onto_plus_minus_one() {
+        let mut b = IntrinsicBaseline::default();
+        assert_eq!(b.min_max(0.3), 0.0, "one value: no range yet");
+        assert_eq!(b.min_max(0.7), 1.0);
+        assert_eq!(b.min_max(0.3), -1.0);
+        assert!((b.min_max(0.5) - 0.0).abs() < 1e-6);
+        assert_eq!(b.min_max(1.1), 1.0, "a new maximum");
+        assert!(
+            (b.min_max(0.7) - 0.0).abs() < 1e-6,
+            "0.7 is now the middle of [0.3, 1.1]"
+        );
     }
 }
