@@ -27,8 +27,9 @@ use crate::sim::VecEnv;
 #[derive(Clone, Debug, Serialize)]
 pub struct Inspection {
     pub frames: usize,
-    /// Shares of live channels of conv 1-3 ([`CpuLearner::encoder_activity`]).
-    pub conv_live: [f32; 3],
+    /// Shares of live channels of conv 1-3 ([`CpuLearner::encoder_activity`]); `None` for a
+    /// run of `observation = "state"`, which has no encoder (φ is the worlds' state).
+    pub conv_live: Option<[f32; 3]>,
     /// φ's live share, spread and relative spread over the frames ([`latent_health`]).
     pub latent_live: f32,
     pub latent_spread: f32,
@@ -41,23 +42,31 @@ pub struct Inspection {
 }
 
 /// Encodes the states of `envs` environments after each of `0..steps` random steps (seeded)
-/// and measures the networks of `learner` on them.
+/// and measures the networks of `learner` on them; with `state` (a run of `observation =
+/// "state"`) φ is the worlds' state observation instead of the frames' encoding.
 pub fn inspect(
     learner: &Learner,
     scene: &SceneSpec,
     envs: usize,
     steps: usize,
     seed: u64,
+    state: Option<crate::sim::state::StateSpec>,
 ) -> Result<Inspection> {
     let mut env = VecEnv::new(scene, envs, seed, 1)?;
     let mut renderer = Renderer::new(&ComputeDevice::Cpu, scene)?;
     let mut rng = Pcg64::seed_from_u64(seed ^ 0x1A5_9EC7);
     let mut frames = Vec::new();
+    let mut states = Vec::new();
     let mut outs = Vec::new();
     for step in 0..steps.max(1) {
-        let mut f = Vec::new();
-        env.render(&mut renderer, &mut f)?;
-        frames.extend_from_slice(&f);
+        match state {
+            Some(spec) => states.extend(env.states(spec)),
+            None => {
+                let mut f = Vec::new();
+                env.render(&mut renderer, &mut f)?;
+                frames.extend_from_slice(&f);
+            }
+        }
         if step + 1 < steps {
             let actions: Vec<[f32; 2]> = (0..envs)
                 .map(|_| [rng.random_range(-1.0..1.0), -1.0])
@@ -66,8 +75,14 @@ pub fn inspect(
         }
     }
     let cpu = CpuLearner::new(CaclaConfig::default(), learner.networks())?;
-    let encoder = cpu.encoder_activity(&frames);
-    let phi = &encoder.phi;
+    let (conv_live, phi) = match state {
+        Some(_) => (None, states),
+        None => {
+            let e = cpu.encoder_activity(&frames);
+            (Some(e.conv_live), e.phi)
+        }
+    };
+    let phi = &phi;
     let (latent_live, latent_spread, latent_cv) = latent_health(phi);
     let (value_mean, value_std) = mean_std(&cpu.value(phi));
     let acts = cpu.act_mean(phi);
@@ -75,7 +90,7 @@ pub fn inspect(
         std::array::from_fn(|k| mean_std(&acts.iter().map(|a| a[k]).collect::<Vec<_>>()));
     Ok(Inspection {
         frames: phi.len(),
-        conv_live: encoder.conv_live,
+        conv_live,
         latent_live,
         latent_spread,
         latent_cv,

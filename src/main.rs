@@ -645,18 +645,24 @@ fn main() -> Result<()> {
         } => {
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let learner = lagrasp::run_dir::load_policy(&run, &ComputeDevice::Cpu)?;
-            let i = lagrasp::inspect::inspect(&learner, &scene, envs, steps, common.seed)?;
+            let state = lagrasp::config::TrainConfig::state_spec_of_run(&run)?;
+            let i = lagrasp::inspect::inspect(&learner, &scene, envs, steps, common.seed, state)?;
             if json {
                 println!("{}", serde_json::to_string(&i)?);
             } else {
-                let [c1, c2, c3] = i.conv_live;
+                let convs = match i.conv_live {
+                    Some([c1, c2, c3]) => format!(
+                        "live conv1 {:.0}%, conv2 {:.0}%, conv3 {:.0}%",
+                        100.0 * c1,
+                        100.0 * c2,
+                        100.0 * c3
+                    ),
+                    None => "φ is the state (no encoder)".into(),
+                };
                 println!(
-                    "{} frames: live conv1 {:.0}%, conv2 {:.0}%, conv3 {:.0}%, φ {:.0}% of units; \
+                    "{} frames: {convs}, φ {:.0}% of units; \
                      φ spread {:.3e} (relative {:.3e}); V {:.3} ± {:.3e}; Ac [{:.3} ± {:.3e}, {:.3} ± {:.3e}]",
                     i.frames,
-                    100.0 * c1,
-                    100.0 * c2,
-                    100.0 * c3,
                     100.0 * i.latent_live,
                     i.latent_spread,
                     i.latent_cv,
@@ -829,12 +835,19 @@ fn main() -> Result<()> {
                             .collect()
                     }
                     BenchKind::Train => {
+                        // Under `state`, the state preset's config (its e_max is in the state's
+                        // units); the paper's defaults otherwise.
+                        let base = match observation {
+                            lagrasp::config::Observation::State => {
+                                lagrasp::reproduce::state_config()
+                            }
+                            lagrasp::config::Observation::Pixels => Default::default(),
+                        };
                         let cfg = lagrasp::config::TrainConfig {
                             envs,
                             seed,
                             threads: t,
-                            observation,
-                            ..Default::default()
+                            ..base
                         };
                         vec![lagrasp::bench::train(
                             &scene,

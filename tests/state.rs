@@ -1,7 +1,7 @@
 //! `observation = "state"` (issue 35): φ is the world's true state through the documented
 //! scaling (`lagrasp::sim::state`), and a state run resumes to the same episodes.
 
-use lagrasp::config::{Observation, TrainConfig};
+use lagrasp::config::{Observation, TimeLimit, TrainConfig};
 use lagrasp::gpu::ComputeDevice;
 use lagrasp::imagination::ImaginationKind;
 use lagrasp::scene::SceneSpec;
@@ -148,4 +148,42 @@ fn a_state_run_resumes_to_the_same_episodes_and_its_policy_evaluates() {
     ));
     let rec = lagrasp::eval::run_episodes(&sc, &mut pol, 4, 4, 1, 2).unwrap();
     assert_eq!(rec.len(), 4);
+}
+
+/// The critic's target at the 50-step limit: `time_limit = "terminal"` stores the truncating
+/// transition as terminal (y = r), `bootstrap` does not (y = r + γV′(s_T)); the absorbing ends
+/// are terminal under both. φ′'s time entry is 1 exactly at the limit.
+#[test]
+fn the_time_limit_is_terminal_only_where_the_config_says() {
+    for limit in [TimeLimit::Bootstrap, TimeLimit::Terminal] {
+        let cfg = TrainConfig {
+            variant: ImaginationKind::None,
+            random_steps: u64::MAX,
+            time_limit: limit,
+            ..state_config(5)
+        };
+        let scene = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
+        let mut t = Trainer::new(cfg, &scene, &ComputeDevice::Cpu).unwrap();
+        // 60 locksteps: every environment reaches its first 50-step limit unless it ended.
+        for _ in 0..60 {
+            t.step().unwrap();
+        }
+        let mut at_limit = 0;
+        for i in 0..t.b_latent().len() {
+            let tr = t.b_latent().get(i);
+            let ended_by_reward = tr.r.abs() >= 5.0;
+            if ended_by_reward {
+                assert!(tr.terminal, "a grasp or a topple is terminal");
+            } else if tr.phi_next[7] == 1.0 {
+                at_limit += 1;
+                assert_eq!(tr.terminal, limit == TimeLimit::Terminal, "{limit:?}");
+            } else {
+                assert!(
+                    !tr.terminal,
+                    "{limit:?}: a step inside the episode is not terminal"
+                );
+            }
+        }
+        assert!(at_limit > 0, "no episode reached the limit");
+    }
 }

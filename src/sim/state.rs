@@ -26,13 +26,7 @@
 
 use super::world::GraspWorld;
 
-/// Entries of the state observation (φ's size, Fig. 1: 16).
-pub const STATE_DIM: usize = 16;
-/// Entries that carry state; the rest are 0.
-pub const STATE_USED: usize = 8;
-
-/// A state observation.
-pub type StateObs = [f32; STATE_DIM];
+pub use super::{StateObs, STATE_DIM};
 
 /// What the state observation holds (config fields of `observation = "state"`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -48,7 +48,7 @@ pub struct StepOutcome {
     /// The state observation after the step, before any reset ([`crate::sim::state`]; the
     /// final observation s_{t+1} where the episode ended). Filled by [`crate::sim::VecEnv`]
     /// when its worlds report state; zeros otherwise.
-    pub state: crate::sim::state::StateObs,
+    pub state: super::StateObs,
 }
 
 /// The phase of an agent step a physics step belongs to (for [`TraceRow`]).
