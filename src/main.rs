@@ -248,9 +248,17 @@ enum Cmd {
         /// Little-endian f32 `[steps, envs, 2]` (a_shoulder, a_hand).
         #[arg(long)]
         actions: PathBuf,
-        /// Folder for obs.u8, final_obs.u8, reward.f32 and flags.u8 (`lagrasp::vector_env::rollout`).
+        /// Folder for obs.u8, final_obs.u8 (`--obs-mode state`: obs.f32, final_obs.f32),
+        /// reward.f32 and flags.u8 (`lagrasp::vector_env::rollout`).
         #[arg(long)]
         out: PathBuf,
+        /// What `obs` holds: `rgb`, the frames, or `state`, the world's state `[16]` f32
+        /// (`lagrasp::sim::state`; nothing is rendered and `--device` is not used).
+        #[arg(long, default_value = "rgb", value_parser = lagrasp::vector_env::ObsMode::NAMES)]
+        obs_mode: String,
+        /// `--obs-mode state`: entry 7 of the state is t / T (`false`: 0), as `state_time`.
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        state_time: bool,
     },
     /// Throughput benchmarks.
     Bench {
@@ -750,15 +758,24 @@ fn main() -> Result<()> {
             envs,
             actions,
             out,
+            obs_mode,
+            state_time,
         } => {
+            use lagrasp::vector_env::{ObsMode, PixelVecEnv};
+            let mode = ObsMode::from_name(&obs_mode, state_time)?;
             let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
             let actions = lagrasp::vector_env::read_actions(&actions, envs.max(1))?;
-            let mut env = lagrasp::vector_env::PixelVecEnv::new(
+            let device = match mode {
+                ObsMode::Rgb => device.resolve()?,
+                ObsMode::State(_) => ComputeDevice::Cpu,
+            };
+            let mut env = PixelVecEnv::with_obs_mode(
                 &scene,
                 envs,
                 common.seed,
                 common.threads,
-                device.resolve()?,
+                device,
+                mode,
             )?;
             let sum = lagrasp::vector_env::rollout(&mut env, &actions, &out)?;
             println!("{}", serde_json::to_string(&sum)?);
