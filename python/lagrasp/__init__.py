@@ -1,7 +1,9 @@
 """lagrasp's grasp world as a Gymnasium ``VectorEnv``.
 
 A camera sees a robot arm (a shoulder joint and a hand that opens and closes) and a glass on a
-table; the observation is its 64x32 RGB frame, channel-major (``(3, 32, 64)`` uint8). An action is
+table; the observation is its 64x32 RGB frame, channel-major (``(3, 32, 64)`` uint8), or with
+``obs_mode="state"`` the world's true state (``(16,)`` float32, the trainer's
+``observation = "state"``; layout below, :data:`STATE_LAYOUT`). An action is
 ``(a_shoulder, a_hand)`` in ``[-1, 1]^2``: the shoulder turns by ``a_shoulder`` times the scene's
 ``arm.max_step_deg``; ``a_hand > 0`` closes the hand, which ends in a grasp check. The reward is
 +10 for a grasp (the fingers hold the glass through the check rotation in rapier3d's physics),
@@ -10,13 +12,40 @@ table; the observation is its 64x32 RGB frame, channel-major (``(3, 32, 64)`` ui
 The physics, rendering and auto-reset run in Rust (``lagrasp._native``, the library's
 ``vector_env::PixelVecEnv``), with the GIL released; this module adds the spaces and the info
 dicts. For a seed, the observations, rewards and flags equal those of ``lagrasp rollout`` bit for
-bit (``tests/test_vector_env.py``).
+bit (``lagrasp rollout --obs-mode state`` for the state mode; ``tests/test_vector_env.py``).
 
 Auto-reset is ``AutoresetMode.SAME_STEP``: an environment whose episode ends (terminated: a
 grasp or a topple; truncated: T steps) starts its next episode in the same ``step``; the
-observation returned is the new episode's first, and the frame it ended in is in
+observation returned is the new episode's first, and the frame (or state) it ended in is in
 ``info["final_obs"][i]`` (with ``info["final_info"]``). It is what the Rust trainer does, so the
 two see the same episodes, and no step is spent on a reset.
+
+The state observation (``obs_mode="state"``; built by ``src/sim/state.rs``, whose module doc is
+the reference for its layout and scaling), one float32 per entry:
+
+== ========================================================= ================================
+i  what                                                      scaling
+== ========================================================= ================================
+0  measured shoulder angle                                   0 at the scene's lower
+                                                             ``arm.limits_deg``, 1 at the upper
+1  the shoulder motor's target                               as 0
+2  the glass's place on its arc (the shoulder angle that     as 0
+   puts the hand at it)
+3  the glass relative to the hand, (2) - (0)                 0.5 + 0.5 (glass - shoulder) / span
+4  the glass's tilt from vertical                            tilt / ``task.topple_tilt_deg``
+                                                             (1 = toppled)
+5  the hand's closure (command)                              0 open, 1 closed
+6  the glass's distance from the shoulder axis               distance / ``hand.reach``
+7  time t / T (steps of the episode so far over T)           0 when ``state_time=False``
+8+ unused (0)
+== ========================================================= ================================
+
+Every entry is finite and at least 0 (``state.rs`` clamps them below at 0 and replaces a
+non-finite value by 0). Entries 5 and 7 are at most 1 (a closure is 0 or 1; t never exceeds T) and
+8-15 are 0; the others are about unit range while the arm and glass stay in the scene's window,
+but have no upper bound the physics guarantees (the glass can be pushed past its arc or reach,
+tilted past the topple angle up to 180 degrees, the shoulder overshoots its limits a little), so
+their upper bound in the observation space is ``inf``.
 """
 
 from __future__ import annotations
@@ -31,12 +60,27 @@ from gymnasium.vector.utils import batch_space
 
 from . import _native
 
-__all__ = ["GraspVectorEnv", "embedded_scenes", "OBS_SHAPE"]
+__all__ = ["GraspVectorEnv", "embedded_scenes", "state_space", "OBS_SHAPE", "STATE_SHAPE"]
 
-#: One observation: channel-major RGB, row 0 at the top.
+#: One observation of ``obs_mode="rgb"``: channel-major RGB, row 0 at the top.
 OBS_SHAPE = tuple(_native.FRAME_SHAPE)
+#: One observation of ``obs_mode="state"``: the 16 entries of the module doc's table.
+STATE_SHAPE = tuple(_native.STATE_SHAPE)
 
 _DEVICES = ("auto", "cpu", "gpu")
+_OBS_MODES = ("rgb", "state")
+
+
+def state_space(state_time: bool = True) -> spaces.Box:
+    """The single observation space of ``obs_mode="state"``: ``Box(low, high, (16,), float32)``
+    with ``low = 0`` everywhere and ``high`` = ``inf`` for entries 0-4 and 6, 1 for entry 5 (the
+    hand's closure) and entry 7 (t / T; 0 when ``state_time`` is off), 0 for the unused 8-15: the
+    bounds ``src/sim/state.rs`` guarantees (module doc)."""
+    high = np.full(STATE_SHAPE, np.inf, np.float32)
+    high[5] = 1.0
+    high[7] = 1.0 if state_time else 0.0
+    high[8:] = 0.0
+    return spaces.Box(np.zeros(STATE_SHAPE, np.float32), high, STATE_SHAPE, np.float32)
 
 
 def embedded_scenes() -> list[str]:
@@ -71,6 +115,12 @@ class GraspVectorEnv(VectorEnv):
             ``"auto"`` (a hardware GPU if there is one, else the CPU). Physics is on the CPU.
         threads: threads of the physics (and CPU rendering) pool; 0 = all cores.
         allow_software_adapter: let ``device="gpu"`` use a software adapter (lavapipe).
+        obs_mode: ``"rgb"`` (the frames, ``Box(0, 255, (3, 32, 64), uint8)``) or ``"state"``
+            (the world's state, ``(16,)`` float32, :func:`state_space`; layout in the module doc
+            and ``src/sim/state.rs``). In state mode nothing is rendered: ``device`` is checked
+            but no GPU is opened, and :attr:`device` is ``"cpu"``.
+        state_time: ``obs_mode="state"`` only: entry 7 of the state is t / T (the trainer's
+            ``state_time``); ``False`` leaves it 0. Ignored in rgb mode.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -83,7 +133,13 @@ class GraspVectorEnv(VectorEnv):
         device: str = "auto",
         threads: int = 0,
         allow_software_adapter: bool = False,
+        obs_mode: str = "rgb",
+        state_time: bool = True,
     ):
+        if not isinstance(obs_mode, str) or obs_mode not in _OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {', '.join(_OBS_MODES)}; got {obs_mode!r}")
+        if not isinstance(state_time, (bool, np.bool_)):
+            raise ValueError(f"state_time must be a bool, got {state_time!r}")
         num_envs = _check_int("num_envs", num_envs, 1)
         threads = _check_int("threads", threads, 0)
         seed = _check_seed(seed) or 0
@@ -98,9 +154,16 @@ class GraspVectorEnv(VectorEnv):
             device.lower(),
             threads,
             bool(allow_software_adapter),
+            obs_mode,
+            bool(state_time),
         )
         self.num_envs = num_envs
-        self.single_observation_space = spaces.Box(0, 255, OBS_SHAPE, np.uint8)
+        self.obs_mode = obs_mode
+        self.state_time = bool(state_time) if obs_mode == "state" else None
+        if obs_mode == "state":
+            self.single_observation_space = state_space(bool(state_time))
+        else:
+            self.single_observation_space = spaces.Box(0, 255, OBS_SHAPE, np.uint8)
         self.single_action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -155,8 +218,11 @@ class GraspVectorEnv(VectorEnv):
     def step(self, actions):
         """Steps every environment with ``actions`` ``(num_envs, 2)`` (any float dtype; values
         outside [-1, 1] are clipped as in training). Returns ``(obs, reward, terminated,
-        truncated, info)``: ``info["success"]``, ``info["toppled"]`` per environment, and, where
-        an episode ended, ``info["final_obs"]`` and ``info["final_info"]`` (SAME_STEP)."""
+        truncated, info)``: obs ``(num_envs, 3, 32, 64)`` uint8 (rgb) or ``(num_envs, 16)``
+        float32 (state); ``info["success"]``, ``info["toppled"]`` per environment, and, where an
+        episode ended, ``info["final_obs"]`` (an object array: at those environments the frame or
+        state it ended in, shaped as one observation; ``None`` elsewhere) and
+        ``info["final_info"]`` (SAME_STEP)."""
         a = np.asarray(actions)
         if a.dtype.kind != "f":
             raise ValueError(
@@ -202,4 +268,7 @@ class GraspVectorEnv(VectorEnv):
 
     def __repr__(self) -> str:
         where = self._env.device if self._env is not None else "closed"
-        return f"GraspVectorEnv(num_envs={self.num_envs}, device={where!r})"
+        return (
+            f"GraspVectorEnv(num_envs={self.num_envs}, obs_mode={self.obs_mode!r}, "
+            f"device={where!r})"
+        )

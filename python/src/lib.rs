@@ -1,7 +1,8 @@
 //! `lagrasp._native`: the extension module under the Python package `lagrasp`.
 //!
 //! It holds one [`PixelVecEnv`] (the library's, shared with `lagrasp rollout` and
-//! `lagrasp bench env`) and copies what each step returns into numpy arrays; the Gymnasium
+//! `lagrasp bench env`), in one of its observation modes (`rgb`: frames, `state`: the world's
+//! state, `lagrasp::sim::state`), and copies what each step returns into numpy arrays; the Gymnasium
 //! `VectorEnv` around it (`lagrasp/__init__.py`) builds the spaces and the info dicts. Nothing
 //! of the world is computed here. Errors of the library (a scene field out of range, a missing
 //! file, an action that is not finite) become `ValueError`s, a device that cannot be had a
@@ -12,7 +13,8 @@ use std::borrow::Cow;
 
 use lagrasp::render::{FRAME_H, FRAME_W};
 use lagrasp::scene::SceneSpec;
-use lagrasp::vector_env::PixelVecEnv;
+use lagrasp::sim::state::{StateObs, STATE_DIM};
+use lagrasp::vector_env::{ObsMode, PixelVecEnv};
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -35,10 +37,37 @@ fn frames_array<'py>(py: Python<'py>, frames: &[u8], n: usize) -> PyResult<Bound
         .into_any())
 }
 
+/// `[n, 16]` f32 numpy array of `states` (one copy).
+fn states_array<'py>(py: Python<'py>, states: &[StateObs]) -> PyResult<Bound<'py, PyAny>> {
+    Ok(PyArray1::from_slice(py, states.as_flattened())
+        .reshape([states.len(), STATE_DIM])?
+        .into_any())
+}
+
+/// The current observations of `env`: `[N, 3, 32, 64]` u8 frames, or `[N, 16]` f32 states.
+fn obs_array<'py>(py: Python<'py>, env: &PixelVecEnv) -> PyResult<Bound<'py, PyAny>> {
+    match env.obs_mode() {
+        ObsMode::Rgb => frames_array(py, env.frames(), env.len()),
+        ObsMode::State(_) => states_array(py, env.states()),
+    }
+}
+
+/// The final observations of the latest step, shaped as [`obs_array`]'s (meaningful at the rows
+/// of the episodes that ended in it).
+fn final_obs_array<'py>(py: Python<'py>, env: &PixelVecEnv) -> PyResult<Bound<'py, PyAny>> {
+    match env.obs_mode() {
+        ObsMode::Rgb => frames_array(py, env.final_frames(), env.len()),
+        ObsMode::State(_) => states_array(py, env.final_states()),
+    }
+}
+
 #[pymethods]
 impl NativeVecEnv {
     #[new]
-    #[pyo3(signature = (num_envs, scene=None, seed=0, device="auto", threads=0, allow_software_adapter=false))]
+    /// `obs_mode`: `rgb` (frames) or `state` (the world's state; nothing is rendered and
+    /// `device` is checked but not opened); `state_time`: the state's entry 7 is t / T.
+    #[pyo3(signature = (num_envs, scene=None, seed=0, device="auto", threads=0, allow_software_adapter=false, obs_mode="rgb", state_time=true))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         num_envs: usize,
@@ -47,15 +76,27 @@ impl NativeVecEnv {
         device: &str,
         threads: usize,
         allow_software_adapter: bool,
+        obs_mode: &str,
+        state_time: bool,
     ) -> PyResult<Self> {
+        let mode = ObsMode::from_name(obs_mode, state_time).map_err(value_error)?;
         let spec = SceneSpec::load_or_default(scene.as_deref()).map_err(value_error)?;
         let choice: DeviceChoice = device.parse().map_err(value_error)?;
-        let device = ComputeDevice::resolve(choice, allow_software_adapter)
-            .map_err(|e| PyRuntimeError::new_err(format!("device `{device}`: {e:#}")))?;
+        let device = match mode {
+            ObsMode::Rgb => ComputeDevice::resolve(choice, allow_software_adapter)
+                .map_err(|e| PyRuntimeError::new_err(format!("device `{device}`: {e:#}")))?,
+            ObsMode::State(_) => ComputeDevice::Cpu,
+        };
         let env = py
-            .detach(|| PixelVecEnv::new(&spec, num_envs, seed, threads, device))
+            .detach(|| PixelVecEnv::with_obs_mode(&spec, num_envs, seed, threads, device, mode))
             .map_err(value_error)?;
         Ok(Self { env })
+    }
+
+    /// `rgb` or `state`.
+    #[getter]
+    fn obs_mode(&self) -> &'static str {
+        self.env.obs_mode().name()
     }
 
     #[getter]
@@ -93,12 +134,13 @@ impl NativeVecEnv {
     fn reset<'py>(&mut self, py: Python<'py>, seed: Option<u64>) -> PyResult<Bound<'py, PyAny>> {
         let env = &mut self.env;
         py.detach(|| env.reset(seed)).map_err(value_error)?;
-        frames_array(py, self.env.frames(), self.env.len())
+        obs_array(py, &self.env)
     }
 
     /// Steps with `actions` (`[N, 2]` float32, C order); returns (obs, reward, terminated,
-    /// truncated, success, toppled, final_obs), the last `None` unless an episode ended (then
-    /// `[N, 3, 32, 64]` u8, meaningful where terminated or truncated).
+    /// truncated, success, toppled, final_obs): obs `[N, 3, 32, 64]` u8 (rgb) or `[N, 16]` f32
+    /// (state); final_obs `None` unless an episode ended, then shaped as obs and meaningful where
+    /// terminated or truncated.
     fn step<'py>(
         &mut self,
         py: Python<'py>,
@@ -129,13 +171,13 @@ impl NativeVecEnv {
         py.detach(|| env.step(&acts).map(|_| ()))
             .map_err(value_error)?;
         let outs = self.env.outcomes();
-        let obs = frames_array(py, self.env.frames(), n)?;
+        let obs = obs_array(py, &self.env)?;
         let reward = PyArray1::from_iter(py, outs.iter().map(|o| f64::from(o.reward)));
         let flag = |f: fn(&lagrasp::sim::StepOutcome) -> bool| {
             PyArray1::from_iter(py, outs.iter().map(f)).into_any()
         };
         let final_obs = if outs.iter().any(|o| o.done) {
-            frames_array(py, self.env.final_frames(), n)?
+            final_obs_array(py, &self.env)?
         } else {
             py.None().into_bound(py)
         };
@@ -200,5 +242,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<NativeVecEnv>()?;
     m.add_function(wrap_pyfunction!(embedded_scenes, m)?)?;
     m.add("FRAME_SHAPE", (3usize, FRAME_H, FRAME_W))?;
+    m.add("STATE_SHAPE", (STATE_DIM,))?;
     Ok(())
 }

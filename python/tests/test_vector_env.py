@@ -1,4 +1,5 @@
-"""GraspVectorEnv against the Rust VecEnv (``lagrasp rollout``), Gymnasium's contract, and bad input.
+"""GraspVectorEnv against the Rust VecEnv (``lagrasp rollout``), Gymnasium's contract, and bad input,
+in both observation modes (``obs_mode="rgb"`` and ``"state"``).
 
 The bit-for-bit test needs the ``lagrasp`` binary: ``$LAGRASP_BIN``, else ``target/release/lagrasp``
 of this repository (``cargo build --release``). It fails, not skips, without one.
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import tomllib
 from pathlib import Path
 
 import gymnasium
@@ -58,14 +60,18 @@ def test_spaces_and_metadata():
     env.close()
 
 
-def test_equal_to_the_rust_vecenv_bit_for_bit(tmp_path):
-    n, steps, seed = 5, 200, 11
-    env = GraspVectorEnv(n, seed=seed, device="cpu", threads=2)
+def record_python(env: GraspVectorEnv, steps: int):
+    """Steps ``env`` under :func:`mixed_actions` (seeded) and returns what ``lagrasp rollout``
+    writes: actions ``(steps, N, 2)``, obs ``(steps + 1, N, *obs)``, final obs ``(steps, N, *obs)``
+    (zeros where no episode ended), rewards ``(steps, N)`` and flags ``(steps, N, 4)``; every
+    observation and final observation is checked to lie in the env's observation space."""
     obs, _ = env.reset()
     rng = np.random.default_rng(7)
-    got_obs, got_fin = [obs], np.zeros((steps, n, 3, 32, 64), np.uint8)
+    one = env.single_observation_space
+    got_obs, got_fin = [obs], np.zeros((steps, *obs.shape), obs.dtype)
     got_rew, got_flags, acts = [], [], []
     for t in range(steps):
+        assert env.observation_space.contains(obs), (t, obs)
         a = mixed_actions(env, t, rng)
         acts.append(a)
         obs, rew, term, trunc, info = env.step(a)
@@ -74,28 +80,155 @@ def test_equal_to_the_rust_vecenv_bit_for_bit(tmp_path):
         got_flags.append(np.stack([term, trunc, info["success"], info["toppled"]], axis=1))
         if "final_obs" in info:
             for i in np.flatnonzero(info["_final_obs"]):
+                assert one.contains(info["final_obs"][i]), (t, i, info["final_obs"][i])
                 got_fin[t, i] = info["final_obs"][i]
-    np.stack(acts).astype("<f4").tofile(tmp_path / "actions.f32")
+    return np.stack(acts), np.stack(got_obs), got_fin, np.stack(got_rew), np.stack(got_flags)
+
+
+def rust_rollout(tmp_path: Path, n: int, seed: int, acts: np.ndarray, mode_args=()):
+    """``lagrasp rollout`` on ``acts`` (as :func:`record_python` returns them) into
+    ``tmp_path/rust``; returns its obs, final obs, rewards and flags, shaped as
+    :func:`record_python`'s, and its JSON summary. ``mode_args``: ``--obs-mode state ...``."""
+    steps = acts.shape[0]
+    acts.astype("<f4").tofile(tmp_path / "actions.f32")
     out = tmp_path / "rust"
     summary = subprocess.run(
         [lagrasp_bin(), "rollout", "--envs", str(n), "--seed", str(seed), "--threads", "1",
-         "--device", "cpu", "--actions", str(tmp_path / "actions.f32"), "--out", str(out)],
+         "--device", "cpu", "--actions", str(tmp_path / "actions.f32"), "--out", str(out),
+         *mode_args],
         check=True, capture_output=True, text=True,
     ).stdout
-    want_obs = np.fromfile(out / "obs.u8", np.uint8).reshape(steps + 1, n, 3, 32, 64)
-    want_fin = np.fromfile(out / "final_obs.u8", np.uint8).reshape(steps, n, 3, 32, 64)
+    if "state" in mode_args:
+        read = lambda name: np.fromfile(out / f"{name}.f32", "<f4").reshape(-1, n, 16)
+        assert not (out / "obs.u8").exists()
+    else:
+        read = lambda name: np.fromfile(out / f"{name}.u8", np.uint8).reshape(-1, n, 3, 32, 64)
+    want_obs, want_fin = read("obs"), read("final_obs")
+    assert want_obs.shape[0] == steps + 1 and want_fin.shape[0] == steps
     want_rew = np.fromfile(out / "reward.f32", "<f4").reshape(steps, n)
     want_flags = np.fromfile(out / "flags.u8", np.uint8).reshape(steps, n, 4).astype(bool)
-    got_flags = np.stack(got_flags)
-    # The 200 steps hold every kind of ending, so the flags are tested, not only zeros.
+    return want_obs, want_fin, want_rew, want_flags, summary
+
+
+def assert_bit_equal(got, want):
+    """``record_python``'s arrays equal ``rust_rollout``'s bit for bit (and every kind of ending
+    occurs, so the flags and final observations are tested, not only zeros)."""
+    _, got_obs, got_fin, got_rew, got_flags = got
+    want_obs, want_fin, want_rew, want_flags, summary = want
     term, trunc, succ, topp = (got_flags[..., k] for k in range(4))
     assert succ.sum() >= 3 and topp.sum() >= 1 and trunc.sum() >= 3, summary
     assert not (term & trunc).any() and ((succ | topp) == term).all()
-    assert np.array_equal(np.stack(got_obs), want_obs)
-    assert np.array_equal(got_fin, want_fin)
-    assert np.array_equal(np.stack(got_rew), want_rew.astype(np.float64))
+    assert got_obs.dtype == want_obs.dtype
+    # As bytes: a float state that differs only in its sign bit (or a NaN) is a difference.
+    assert got_obs.tobytes() == want_obs.tobytes()
+    assert got_fin.tobytes() == want_fin.tobytes()
+    assert np.array_equal(got_rew, want_rew.astype(np.float64))
     assert np.array_equal(got_flags, want_flags)
-    assert set(np.unique(np.stack(got_rew))) <= {-10.0, 0.0, 10.0}
+    assert set(np.unique(got_rew)) <= {-10.0, 0.0, 10.0}
+
+
+def test_equal_to_the_rust_vecenv_bit_for_bit(tmp_path):
+    n, steps, seed = 5, 200, 11
+    env = GraspVectorEnv(n, seed=seed, device="cpu", threads=2)
+    got = record_python(env, steps)
+    assert_bit_equal(got, rust_rollout(tmp_path, n, seed, got[0]))
+
+
+@pytest.mark.parametrize("state_time", [True, False])
+def test_state_mode_equal_to_rollout_obs_mode_state_bit_for_bit(tmp_path, state_time):
+    n, steps, seed = 5, 200, 11
+    env = GraspVectorEnv(n, seed=seed, device="cpu", threads=2, obs_mode="state",
+                         state_time=state_time)
+    got = record_python(env, steps)
+    assert got[1].dtype == np.float32 and got[1].shape == (steps + 1, n, 16)
+    args = ("--obs-mode", "state", "--state-time", str(state_time).lower())
+    assert_bit_equal(got, rust_rollout(tmp_path, n, seed, got[0], args))
+    # Entry 7 is t / T with the time, 0 without; the unused entries are 0.
+    assert (got[1][..., 7] > 0).any() == state_time
+    assert (got[1][..., 8:] == 0).all()
+    # The same physics as the rgb mode (the state mode only observes differently).
+    rgb = record_python(GraspVectorEnv(n, seed=seed, device="cpu", threads=2), steps)
+    assert np.array_equal(rgb[0], got[0]) and np.array_equal(rgb[3], got[3])
+    assert np.array_equal(rgb[4], got[4])
+
+
+def test_state_mode_spaces_and_layout():
+    env = GraspVectorEnv(4, scene="nico_grasp_calibrated", seed=1, device="cpu", threads=1,
+                         obs_mode="state")
+    assert env.obs_mode == "state" and env.state_time is True
+    space = env.single_observation_space
+    assert space == lagrasp.state_space(True) and space.shape == lagrasp.STATE_SHAPE == (16,)
+    assert space.dtype == np.float32 and (space.low == 0).all()
+    assert np.isinf(space.high[[0, 1, 2, 3, 4, 6]]).all()
+    assert space.high[5] == 1 and space.high[7] == 1 and (space.high[8:] == 0).all()
+    assert lagrasp.state_space(False).high[7] == 0
+    assert env.observation_space.shape == (4, 16) and env.action_space.shape == (4, 2)
+    sc = tomllib.loads(env.scene_toml)
+    (lo, hi), tilt = sc["arm"]["limits_deg"], sc["task"]["topple_tilt_deg"]
+    obs, _ = env.reset()
+    assert obs.shape == (4, 16) and obs.dtype == np.float32 and env.observation_space.contains(obs)
+    rng = np.random.default_rng(5)
+    for t in range(40):
+        # The layout of src/sim/state.rs against the privileged state it scales.
+        p = env.privileged()
+        unit = lambda deg: np.maximum((deg - lo) / (hi - lo), 0)
+        np.testing.assert_allclose(obs[:, 0], unit(p["shoulder_deg"]), atol=1e-5)
+        np.testing.assert_allclose(obs[:, 1], unit(p["shoulder_target_deg"]), atol=1e-5)
+        np.testing.assert_allclose(obs[:, 2], unit(p["glass_deg"]), atol=1e-5)
+        np.testing.assert_allclose(obs[:, 4], p["glass_tilt_deg"] / tilt, atol=1e-5)
+        assert set(np.unique(obs[:, 5])) <= {0.0, 1.0}
+        obs, *_ = env.step(mixed_actions(env, t, rng))
+        assert env.observation_space.contains(obs)
+
+
+def test_state_mode_renders_nothing_and_opens_no_gpu():
+    # device="gpu" without a software adapter fails in rgb mode wherever there is no hardware
+    # GPU; the state mode renders nothing, so it does not open one.
+    env = GraspVectorEnv(2, seed=3, device="gpu", threads=1, obs_mode="state")
+    assert env.device == "cpu"
+    assert env.reset()[0].shape == (2, 16)
+    assert "obs_mode='state'" in repr(env)
+
+
+def test_state_mode_final_obs_is_the_ended_state():
+    env = GraspVectorEnv(2, seed=3, device="cpu", threads=1, obs_mode="state")
+    env.reset()
+    hold = np.tile(np.array([0.0, -1.0], np.float32), (2, 1))
+    T = env.max_steps
+    for t in range(T - 1):
+        prev, _, term, trunc, info = env.step(hold)
+        assert not (term | trunc).any() and "final_obs" not in info
+        assert np.allclose(prev[:, 7], (t + 1) / T)
+    obs, _, term, trunc, info = env.step(hold)
+    assert trunc.all() and info["_final_obs"].all()
+    for i in range(2):
+        fin = info["final_obs"][i]
+        assert fin.shape == (16,) and fin.dtype == np.float32
+        assert fin[7] == 1.0 and obs[i, 7] == 0.0  # t = T, then the next episode's t = 0
+        # Holding still, the ended state is the one before it but for the time, and the next
+        # episode's first state has a new glass placement.
+        np.testing.assert_allclose(fin[:7], prev[i, :7], atol=1e-3)
+        assert fin[2] != obs[i, 2]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(obs_mode="pixels"), "obs_mode must be one of rgb, state; got 'pixels'"),
+        (dict(obs_mode="RGB"), "obs_mode must be one of rgb, state; got 'RGB'"),
+        (dict(obs_mode=None), "obs_mode must be one of rgb, state; got None"),
+        (dict(obs_mode="state", state_time="yes"), "state_time must be a bool, got 'yes'"),
+        (dict(obs_mode="state", state_time=1), "state_time must be a bool, got 1"),
+    ],
+)
+def test_bad_obs_mode_is_refused_by_name(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GraspVectorEnv(1, device="cpu", **kwargs)
+    # The extension refuses it too, by the same name, for a caller that bypasses the wrapper.
+    mode = kwargs["obs_mode"]
+    if isinstance(mode, str) and mode not in ("rgb", "state"):
+        with pytest.raises(ValueError, match=f"obs_mode must be `rgb` or `state`, got `{mode}`"):
+            lagrasp._native.NativeVecEnv(1, None, 0, "cpu", 1, False, mode)
 
 
 def test_same_step_autoreset_and_final_info():
