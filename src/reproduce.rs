@@ -356,18 +356,31 @@ impl Preset {
 }
 
 /// The config of protocol v8's state runs ([`Preset::state`]; docs/protocol-v8.md gives each
-/// value that differs from the paper and the development-seed probe that chose it):
+/// value that differs from the paper and the development-seed probes behind it):
 /// - `observation = "state"` with the time t / T in φ, and the 50-step limit terminal for the
 ///   critic (`time_limit`): the state determines the return, so no value is bootstrapped
 ///   past the end of the task;
 /// - e_max = 0.05 on the squared distance in the state's unit-range space (the paper's 6.0 is
 ///   in its latent's units; in this space a 20° shoulder step is ≈ 0.25);
+/// - 5,000 environment steps of uniform random actions first (`random_steps`; CleanRL's SAC):
+///   without them no development probe met a grasp before its actor learnt to avoid the glass;
+/// - r_int centred on its running mean over 1,000 real transitions (`intrinsic_centering`):
+///   Eq. 7-8's r_int ≥ 0 is otherwise a bonus for every step alive;
+/// - both replay buffers at 2,000 transitions (§V: 60K and 200K). CACLA is on-policy (van
+///   Hasselt & Wiering 2007): with the paper's buffers the critic learns the value of the
+///   random phase's behaviour, which topples near the glass, and every development probe
+///   parked at the start; at 2,000 every seed found the grasp (greedy success up to 92%),
+///   though none held it (docs/protocol-v8.md);
 /// - the rest as the paper (§V), TrainConfig's defaults.
 pub fn state_config() -> TrainConfig {
     let mut c = TrainConfig {
         observation: crate::config::Observation::State,
         state_time: true,
         time_limit: crate::config::TimeLimit::Terminal,
+        random_steps: 5_000,
+        intrinsic_centering: 1_000,
+        pixel_buffer: 2_000,
+        latent_buffer: 2_000,
         ..TrainConfig::default()
     };
     c.world_model.e_max = STATE_E_MAX;
@@ -866,11 +879,38 @@ mod tests {
         assert_eq!(runs[3].name(), "none-d7-s2");
         assert_eq!(runs[14].name(), "la-d7-s5");
         assert_eq!(runs[15].name(), "la-d1-s1");
-        for p in [Preset::paper(), Preset::cpu(), Preset::smoke()] {
+        for p in [
+            Preset::paper(),
+            Preset::cpu(),
+            Preset::smoke(),
+            Preset::state(),
+        ] {
             for r in p.runs() {
                 p.config(&r).validate().unwrap();
             }
         }
+    }
+
+    /// The state preset runs protocol v8's test seeds 101-105 only (docs/protocol-v8.md): 15
+    /// Table I runs, then Fig. 5's D_max 1, 2 and 10 for every seed; its config is the state
+    /// mode's, and a preset saved before `first_seed` existed reads as seeds from 1.
+    #[test]
+    fn the_state_preset_runs_the_test_seeds_of_protocol_v8() {
+        let p = Preset::state();
+        let runs = p.runs();
+        assert_eq!(runs.len(), 15 + 15);
+        let seeds: std::collections::BTreeSet<u64> = runs.iter().map(|r| r.seed).collect();
+        assert_eq!(seeds, (101..=105).collect());
+        assert_eq!(runs[0].name(), "none-d7-s101");
+        assert_eq!(runs[14].name(), "la-d7-s105");
+        let c = p.config(&runs[0]);
+        assert_eq!(c.observation, crate::config::Observation::State);
+        assert_eq!((c.episodes, c.seed), (10_000, 101));
+        let mut old = toml::to_string(&Preset::cpu()).unwrap();
+        old = old.replace("first_seed = 1\n", "");
+        assert!(!old.contains("first_seed"));
+        let back: Preset = toml::from_str(&old).unwrap();
+        assert_eq!(back, Preset::cpu());
     }
 
     /// `--fig5-seeds K` keeps Table I's seeds and runs Fig. 5's other D_max values for seeds
