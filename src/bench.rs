@@ -176,7 +176,15 @@ fn fma_loop(simd: crate::agent::conv::Simd, iters: u64) -> (usize, Vec<f32>) {
 /// multiply-adds compiled for the learner's SIMD level, every thread at once (2 FLOP per FMA).
 /// What `learner`'s GFLOP/s compare with.
 pub fn fma_peak(threads: usize, seconds: f64) -> anyhow::Result<serde_json::Value> {
-    let simd = crate::agent::conv::Simd::detect();
+    fma_peak_at(crate::agent::conv::Simd::detect(), threads, seconds)
+}
+
+/// [`fma_peak`] at the given SIMD level (`learner` measures each level's own peak).
+fn fma_peak_at(
+    simd: crate::agent::conv::Simd,
+    threads: usize,
+    seconds: f64,
+) -> anyhow::Result<serde_json::Value> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;
@@ -429,13 +437,106 @@ pub fn learner(
             lines.push(line);
         }
     }
+    if matches!(device, crate::gpu::ComputeDevice::Cpu) {
+        lines.extend(learner_levels(
+            &frames, &a, &r, &t, &w, seconds, seed, threads,
+        )?);
+    }
     // Speed-up of the hand-written learner over burn-flex, from this run's own lines.
-    if lines.len() == 4 {
+    if lines.len() >= 4 {
         for k in 0..2 {
             let ratio = lines[k + 2]["ms_per_update"].as_f64().unwrap_or(f64::NAN)
                 / lines[k]["ms_per_update"].as_f64().unwrap_or(f64::NAN);
             lines[k]["speedup_over_burn_flex"] = json!(ratio);
         }
+    }
+    Ok(lines)
+}
+
+/// `bench learner`'s line per SIMD level this CPU has (`learner-ae-simd`): the Eq. 5 update of
+/// the hand-written learner with every kernel at that level, the levels taking turns window by
+/// window in one run (so a shared machine's load hits them alike), with its GFLOP/s as a share
+/// of the level's own FMA peak ([`fma_peak`]'s loop on the learner's threads, 1 s per level).
+/// `default` marks the level the learner picks ([`Simd::detect`](crate::agent::conv::Simd)).
+#[allow(clippy::too_many_arguments)]
+fn learner_levels(
+    frames: &[u8],
+    a: &[[f32; 2]],
+    r: &[f32],
+    t: &[bool],
+    w: &[f32],
+    seconds: f64,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<Vec<serde_json::Value>> {
+    use crate::agent::cacla::{CaclaConfig, Frames, PixelBatch};
+    use crate::agent::conv::Simd;
+    use crate::agent::learner::{Learner, LearnerBackend};
+    let default = Simd::detect();
+    let levels: Vec<Simd> = [Simd::Avx512, Simd::Avx2, Simd::Portable]
+        .into_iter()
+        .filter(|s| s.supported())
+        .collect();
+    let batch = a.len();
+    let flop = crate::agent::cpu_learner::pixel_update_flop(batch);
+    let mut learners = Vec::new();
+    for &simd in &levels {
+        let mut l = Learner::new(CaclaConfig::default(), &LearnerBackend::Cpu, seed)?;
+        if let Learner::Cpu(c) = &mut l {
+            c.simd = simd;
+        }
+        learners.push(l);
+    }
+    let step = |l: &mut Learner| -> anyhow::Result<()> {
+        l.pixel_update(&PixelBatch {
+            s: Frames::Packed(frames),
+            s_next: Frames::Packed(frames),
+            a,
+            r,
+            terminal: t,
+            weight: w,
+        })?;
+        l.update_target();
+        Ok(())
+    };
+    for l in learners.iter_mut() {
+        step(l)?; // warm up
+    }
+    // (updates, seconds, each window's ms per update) per level.
+    let mut runs = vec![(0u64, 0.0f64, Vec::new()); levels.len()];
+    let window = seconds / LEARNER_WINDOWS as f64;
+    for _ in 0..LEARNER_WINDOWS {
+        for (l, run) in learners.iter_mut().zip(runs.iter_mut()) {
+            let (mut n, t0) = (0u64, Instant::now());
+            while t0.elapsed().as_secs_f64() < window || n == 0 {
+                step(l)?;
+                n += 1;
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            run.0 += n;
+            run.1 += secs;
+            run.2.push(secs / n as f64 * 1e3);
+        }
+    }
+    let mut lines = Vec::new();
+    for (&simd, (n, secs, windows)) in levels.iter().zip(runs) {
+        let peak = fma_peak_at(simd, threads, 1.0)?["gflop_per_s"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        let gflop_s = flop * n as f64 / secs / 1e9;
+        lines.push(json!({
+            "name": "learner-ae-simd",
+            "simd": simd.name(),
+            "default": simd == default,
+            "batch": batch,
+            "threads": threads,
+            "ms_per_update": secs / n as f64 * 1e3,
+            "ms_per_update_windows": windows.clone(),
+            "ms_per_update_fastest_window": windows.iter().copied().fold(f64::INFINITY, f64::min),
+            "gflop_s": gflop_s,
+            "fma_peak_gflop_s": peak,
+            "share_of_fma_peak": gflop_s / peak,
+        }));
     }
     Ok(lines)
 }

@@ -14,9 +14,32 @@
 //! Each kernel is compiled once per [`Simd`] level by [`per_level!`] and picked at run time: the
 //! AVX-512 and AVX2 copies fuse multiply-adds, the portable one rounds twice. Each copy is its own
 //! (never inlined) function: inlined into a large caller, LLVM stops vectorising these loops.
+//!
+//! ## Which copy runs where
+//!
+//! Every copy that fuses sums the same products in the same order, so the AVX-512 and AVX2
+//! levels give the same bits (unit tests hold each copy to its twin, and
+//! `cpu_learner::tests` a whole update at one level to the other). A level may therefore run
+//! another level's copy of a kernel where that one is faster; which copy runs is fixed by the
+//! level and the layer's shape, never by timing at run time, so a run's bits never depend on
+//! the machine's load. At the AVX-512 level (measured on a Zen 4, 2026-12-21, both copies
+//! alternated in one process; `docs/RESULTS.md`, "the learner on AVX-512"):
+//!
+//! | kernel | AVX-512 level runs | AVX2 level runs |
+//! |---|---|---|
+//! | Winograd forward / input gradient, c_in ≥ 8 | AVX-512 intrinsics (`winograd::forward_avx512`) | AVX2 intrinsics |
+//! | Winograd, c_in < 8 ([`winograd_avx512_pays`]) | AVX2 intrinsics (`winograd::forward_avx2`) | AVX2 intrinsics |
+//! | direct forward / input gradient (d1) | plain loop compiled for AVX-512 (64-pixel rows) | plain loop for AVX2 |
+//! | weight gradient | AVX-512 intrinsics (`wgrad_avx512`: 27 sums in registers) | AVX2 intrinsics |
+//! | `enc_dense_many`, both dense backward passes | AVX2 intrinsics (`cpu_learner::dense_avx2`) | AVX2 intrinsics |
+//! | `dec_dense_many`, dense ∂W tiles, sigmoid | plain loop compiled for AVX-512 | plain loop for AVX2 |
+//!
+//! The portable level runs its plain loops everywhere (no FMA, its own bits).
 
 use crate::render::{FRAME_H, FRAME_W};
 
+#[cfg(target_arch = "x86_64")]
+mod wgrad_avx512;
 mod winograd;
 use winograd::forward_impl as winograd_impl;
 pub use winograd::transform_weights as winograd_weights;
@@ -93,6 +116,7 @@ impl Simd {
     fn best() -> Self {
         if std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma")
         {
             Self::Avx512
@@ -256,6 +280,18 @@ pub fn winograd_pays(c_in: usize, c_out: usize) -> bool {
     c_in * c_out >= 32
 }
 
+/// Whether the AVX-512 level runs [`winograd`]'s AVX-512 copy for a layer of `c_in` input
+/// channels, the AVX2 copy otherwise (both give the same bits). Per chunk, the input transform
+/// costs per input channel and its lane-crossing permutes (`vpermt2ps`) cost more than AVX2's
+/// in-lane shuffles, while the products gain from 16 lanes per instruction, so the wide copy
+/// pays from 8 input channels on: one thread, Zen 4, both copies alternated in one process
+/// (2026-12-21; µs per call, AVX-512 against AVX2): 33.9/35.8 (16 → 8), 11.0/12.0 (8 → 4),
+/// 31.8/34.7 (8 → 16), 11.1/12.4 (8 → 4, Mask), 20.9/21.1 (16 → 3); but 18.3/17.9 (3 → 16),
+/// 13.1/12.7 (4 → 8, Mask), 12.7/12.1 (4 → 8). Fixed by the shape alone.
+pub fn winograd_avx512_pays(c_in: usize) -> bool {
+    c_in >= 8
+}
+
 impl Kernel {
     /// The forward kernel of weights `w` (`[c_out, c_in, 3, 3]`).
     pub fn new(w: &[f32], c_in: usize, c_out: usize) -> Self {
@@ -306,7 +342,12 @@ pub fn forward_winograd(
     store: Store<'_>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if simd == Simd::Avx2 && simd.supported() {
+    if simd == Simd::Avx512 && simd.supported() && winograd_avx512_pays(c_in) {
+        // SAFETY: `supported` found AVX-512F.
+        return unsafe { winograd::forward_avx512(inp, c_in, u, bias, out, c_out, store) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if (simd == Simd::Avx2 || simd == Simd::Avx512) && simd.supported() {
         // SAFETY: `supported` found AVX2 and FMA.
         return unsafe { winograd::forward_avx2(inp, c_in, u, bias, out, c_out, store) };
     }
@@ -470,10 +511,28 @@ pub fn flip_transpose(w: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
     wt
 }
 
+/// Weight gradients: `dw[co, ci, ky, kx] += Σ_{y,x} g[co](y, x) · in[ci](y+ky−1, x+kx−1)` and
+/// `db[co] += Σ_{y,x} g[co](y, x)`, with `g` the gradient at the (pre-activation) output.
+pub fn weight_grad(
+    simd: Simd,
+    inp: &[f32],
+    c_in: usize,
+    g: &[f32],
+    c_out: usize,
+    dw: &mut [f32],
+    db: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if simd == Simd::Avx512 && simd.supported() {
+        // SAFETY: `supported` found AVX-512F.
+        return unsafe { wgrad_avx512::weight_grad(inp, c_in, g, c_out, dw, db) };
+    }
+    weight_grad_level(simd, inp, c_in, g, c_out, dw, db)
+}
+
 per_level! {
-    /// Weight gradients: `dw[co, ci, ky, kx] += Σ_{y,x} g[co](y, x) · in[ci](y+ky−1, x+kx−1)` and
-    /// `db[co] += Σ_{y,x} g[co](y, x)`, with `g` the gradient at the (pre-activation) output.
-    pub fn weight_grad(
+    /// [`weight_grad`] compiled for `simd`.
+    fn weight_grad_level(
         inp: &[f32],
         c_in: usize,
         g: &[f32],
@@ -521,6 +580,12 @@ fn weight_grad_impl<const FMA: bool, const LANES: usize>(
             wgrad_block::<1, FMA>(inp, c_in, g, co, dw)
         };
     }
+    bias_grad(g, c_out, db);
+}
+
+/// `db[co] += Σ_{y,x} g[co](y, x)`, per lane of GW pixels, the lanes then summed in order.
+#[inline(always)]
+fn bias_grad(g: &[f32], c_out: usize, db: &mut [f32]) {
     for (co, d) in db.iter_mut().enumerate().take(c_out) {
         let mut acc = [0.0f32; GW];
         for y in 0..H {
@@ -972,6 +1037,83 @@ mod tests {
                     bits(&db) == bits(&want_db),
                     "{name} bias grad {c_in}->{c_out}"
                 );
+            }
+        }
+    }
+
+    /// The AVX-512 intrinsics copies give the bits of their twins: the Winograd forward pass
+    /// ([`winograd::forward_avx512`]) those of the plain loop and of the AVX2 copy for every
+    /// store, and the weight gradient ([`wgrad_avx512`]) those of the plain one-channel loop,
+    /// for Fig. 1's layers and their input-gradient shapes. Skipped (and says so) on a CPU
+    /// without AVX-512.
+    #[test]
+    fn the_avx512_copies_give_the_bits_of_their_twins() {
+        if !Simd::Avx512.supported() {
+            eprintln!("skipped: this CPU has no AVX-512, so there is no AVX-512 copy to compare");
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let shapes = [
+                (3, 16),
+                (16, 8),
+                (8, 4),
+                (4, 4),
+                (4, 8),
+                (8, 16),
+                (16, 3),
+                (8, 3),
+                (4, 16),
+                (3, 8),
+                (16, 16),
+                (1, 5),
+            ];
+            for (c_in, c_out) in shapes {
+                let inp = random_planes(c_in, &mut rng);
+                let g = random_planes(c_out, &mut rng);
+                let w: Vec<f32> = (0..c_out * c_in * 9)
+                    .map(|_| rng.random_range(-0.5..0.5))
+                    .collect();
+                let b: Vec<f32> = (0..c_out).map(|_| rng.random_range(-0.5..0.5)).collect();
+                let mut mask = random_planes(c_out, &mut rng);
+                // A few exact zeros and negative zeros in the mask, where `> 0` must say no.
+                mask[c_out * PLANE / 2] = 0.0;
+                mask[c_out * PLANE / 3] = -0.0;
+                let u = winograd_weights(&w, c_in, c_out);
+                for (k, store) in [Store::Linear, Store::Relu, Store::Mask(&mask)]
+                    .into_iter()
+                    .enumerate()
+                {
+                    let bias = (k < 2).then_some(&b[..]);
+                    let mut want = planes(c_out);
+                    winograd::forward_impl::<true>(&inp, c_in, &u, bias, &mut want, c_out, store);
+                    let (mut got, mut avx2) = (planes(c_out), planes(c_out));
+                    // SAFETY: `supported` found AVX-512F, AVX2 and FMA.
+                    unsafe {
+                        winograd::forward_avx512(&inp, c_in, &u, bias, &mut got, c_out, store);
+                        winograd::forward_avx2(&inp, c_in, &u, bias, &mut avx2, c_out, store);
+                    }
+                    assert!(
+                        bits(&got) == bits(&want),
+                        "Winograd AVX-512 vs plain, {c_in}->{c_out}, store {k}"
+                    );
+                    assert!(
+                        bits(&got) == bits(&avx2),
+                        "Winograd AVX-512 vs AVX2, {c_in}->{c_out}, store {k}"
+                    );
+                }
+                let (mut want_dw, mut want_db) = (vec![0.25f32; w.len()], vec![0.5f32; c_out]);
+                for co in 0..c_out {
+                    wgrad_block::<1, true>(&inp, c_in, &g, co, &mut want_dw);
+                }
+                bias_grad(&g, c_out, &mut want_db);
+                let (mut dw, mut db) = (vec![0.25f32; w.len()], vec![0.5f32; c_out]);
+                // SAFETY: as above.
+                unsafe { wgrad_avx512::weight_grad(&inp, c_in, &g, c_out, &mut dw, &mut db) };
+                assert!(bits(&dw) == bits(&want_dw), "weight grad {c_in}->{c_out}");
+                assert!(bits(&db) == bits(&want_db), "bias grad {c_in}->{c_out}");
             }
         }
     }

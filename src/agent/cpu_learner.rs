@@ -8,7 +8,8 @@
 //! - samples are split into fixed groups of [`GROUP`] ([`pixel_group`]): the convs run sample by
 //!   sample, what reads a 512 KiB dense weight once per [`SUB`] samples (the encoder's and
 //!   decoder's dense layers and their backward passes; the target pass's dense layer once per
-//!   group; with AVX2 several samples' sums share each weight load, `dense_avx2`), both dense
+//!   group; with AVX2, and at the AVX-512 level for three of the four, several samples' sums
+//!   share each weight load, `dense_avx2`; `conv`'s module doc says which copy runs where), both dense
 //!   layers' ∂W once per minibatch ([`dense_weight_grads`]); scratch activations are lent per
 //!   concurrent task, so the working set stays near the cores. Every parameter's gradient sums
 //!   its samples in order, so the bits are those of a loop over whole samples;
@@ -603,10 +604,12 @@ fn enc_dense_many_impl<const FMA: bool, const LANES: usize>(
     fb: &[f32],
     phi: &mut [[f32; LATENT]],
 ) {
+    // The AVX-512 copy runs the AVX2 intrinsics too: 4 samples' plain 16-lane chains took 52
+    // µs against their 13 (one thread, Zen 4, 2026-12-21).
     #[cfg(target_arch = "x86_64")]
-    if LANES == 8 {
-        // SAFETY: LANES is 8 only in the AVX2 copy, which runs where `Simd::supported` found
-        // AVX2 and FMA.
+    if LANES >= 8 {
+        // SAFETY: LANES is 8 or 16 only in the AVX2 and AVX-512 copies, which run where
+        // `Simd::supported` found AVX2 and FMA.
         unsafe { dense_avx2::enc_dense_many(h3s, fw, fb, phi) };
         return;
     }
@@ -645,9 +648,12 @@ fn dec_dense_many_impl<const FMA: bool, const LANES: usize>(
     dfb: &[f32],
     d0: &mut [Vec<f32>],
 ) {
+    // Only the AVX2 copy: compiled for AVX-512, the plain loop below is the faster (25 µs for 4
+    // samples against the intrinsics' 38; one thread, Zen 4, 2026-12-21).
     #[cfg(target_arch = "x86_64")]
     if LANES == 8 {
-        // SAFETY: as in `enc_dense_many_impl`.
+        // SAFETY: LANES is 8 only in the AVX2 copy, which runs where `Simd::supported` found
+        // AVX2 and FMA.
         unsafe { dense_avx2::dec_dense_many(phi, dfw, dfb, d0) };
         return;
     }
@@ -707,8 +713,10 @@ fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
             }
         }
     }
+    // The AVX-512 copy runs the AVX2 intrinsics too (45 µs for 4 samples against the plain
+    // loop's 95 compiled for AVX-512; one thread, Zen 4, 2026-12-21).
     #[cfg(target_arch = "x86_64")]
-    let done = if LANES == 8 {
+    let done = if LANES >= 8 {
         // SAFETY: as in `enc_dense_many_impl`.
         unsafe { dense_avx2::dec_dense_back_lanes(dfw, g_dec, s0, m, lanes) };
         true
@@ -790,8 +798,10 @@ fn enc_dense_back_many_impl<const FMA: bool, const LANES: usize>(
             db[k] += gp[k];
         }
     }
+    // The AVX-512 copy runs the AVX2 intrinsics too (38 µs for 4 samples against the plain
+    // loop's 58 compiled for AVX-512; one thread, Zen 4, 2026-12-21).
     #[cfg(target_arch = "x86_64")]
-    if LANES == 8 {
+    if LANES >= 8 {
         // SAFETY: as in `enc_dense_many_impl`.
         unsafe { dense_avx2::enc_dense_back_many(enc, eft, gphi, gh3) };
         return;
@@ -1768,7 +1778,8 @@ mod tests {
 
     /// The AVX2 dense kernels (`dense_avx2`) give the bits of their portable twins (the same
     /// fused loops compiled without the AVX2 path), for every group size 1..=8 (their blocks
-    /// of 4, 2 and 1 samples), and so do the dense ∂W tiles.
+    /// of 4, 2 and 1 samples), at the AVX2 level and at the AVX-512 level (which runs them for
+    /// `enc_dense_many` and both backward passes, its own plain loop for `dec_dense_many`).
     #[test]
     fn the_avx2_dense_kernels_give_the_bits_of_the_plain_loops() {
         use rand::{Rng, SeedableRng};
@@ -1793,12 +1804,16 @@ mod tests {
         let phis: Vec<[f32; LATENT]> = (0..GROUP)
             .map(|s| std::array::from_fn(|k| gp[s * LATENT + k]))
             .collect();
-        for m in 1..=GROUP {
-            let name = |what: &str| format!("{what}, {m} samples");
+        // The AVX-512 level runs three of these copies, and its own plain loop for the fourth.
+        let levels = [Simd::Avx2, Simd::Avx512]
+            .into_iter()
+            .filter(|s| s.supported());
+        for (simd, m) in levels.flat_map(|s| (1..=GROUP).map(move |m| (s, m))) {
+            let name = |what: &str| format!("{what}, {m} samples, {}", simd.name());
             // f's dense layer.
             let (mut want, mut got) = (vec![[0.0f32; LATENT]; m], vec![[0.0f32; LATENT]; m]);
-            enc_dense_many_impl::<true, 16>(&h3s, &w, &wb[..LATENT], &mut want);
-            enc_dense_many(Simd::Avx2, &h3s, &w, &wb[..LATENT], &mut got);
+            enc_dense_many_impl::<true, 4>(&h3s, &w, &wb[..LATENT], &mut want);
+            enc_dense_many(simd, &h3s, &w, &wb[..LATENT], &mut got);
             assert!(
                 bits(want.as_flattened()) == bits(got.as_flattened()),
                 "{}",
@@ -1807,8 +1822,8 @@ mod tests {
             // g's dense layer.
             let mut want: Vec<Vec<f32>> = (0..m).map(|_| conv::planes(BOT)).collect();
             let mut got = want.clone();
-            dec_dense_many_impl::<true, 16>(&phis[..m], &w, &wb, &mut want);
-            dec_dense_many(Simd::Avx2, &phis[..m], &w, &wb, &mut got);
+            dec_dense_many_impl::<true, 4>(&phis[..m], &w, &wb, &mut want);
+            dec_dense_many(simd, &phis[..m], &w, &wb, &mut got);
             assert!(
                 bits(want.concat().as_slice()) == bits(got.concat().as_slice()),
                 "{}",
@@ -1818,7 +1833,7 @@ mod tests {
             let (mut db_w, mut db_g) = (vec![0.5f32; BOT * HW], vec![0.5f32; BOT * HW]);
             let (mut gw, mut gg) = (phis[..m].to_vec(), phis[..m].to_vec());
             let mut lanes = vec![[[0.0f32; W]; LATENT]; GROUP];
-            dec_dense_back_many_impl::<true, 16>(
+            dec_dense_back_many_impl::<true, 4>(
                 &w,
                 &g_dec,
                 GROUP - m,
@@ -1826,15 +1841,7 @@ mod tests {
                 &mut gw,
                 &mut lanes,
             );
-            dec_dense_back_many(
-                Simd::Avx2,
-                &w,
-                &g_dec,
-                GROUP - m,
-                &mut db_g,
-                &mut gg,
-                &mut lanes,
-            );
+            dec_dense_back_many(simd, &w, &g_dec, GROUP - m, &mut db_g, &mut gg, &mut lanes);
             assert!(
                 bits(gw.as_flattened()) == bits(gg.as_flattened()),
                 "{}",
@@ -1848,8 +1855,8 @@ mod tests {
             let mut want: Vec<Vec<f32>> = (0..m).map(|_| conv::planes(BOT)).collect();
             let mut got = want.clone();
             let (mut db_w, mut db_g) = (vec![0.5f32; LATENT], vec![0.5f32; LATENT]);
-            enc_dense_back_many_impl::<true, 16>(&enc[..m], &w, &phis[..m], &mut db_w, &mut want);
-            enc_dense_back_many(Simd::Avx2, &enc[..m], &w, &phis[..m], &mut db_g, &mut got);
+            enc_dense_back_many_impl::<true, 4>(&enc[..m], &w, &phis[..m], &mut db_w, &mut want);
+            enc_dense_back_many(simd, &enc[..m], &w, &phis[..m], &mut db_g, &mut got);
             assert!(
                 bits(want.concat().as_slice()) == bits(got.concat().as_slice()),
                 "{}",
@@ -1899,6 +1906,54 @@ mod tests {
         let want = update(Frames::Packed(s), Frames::Packed(s_next));
         let got = update(Frames::Each(&s_each), Frames::Each(&s_next_each));
         assert!(want == got);
+    }
+
+    /// Every copy of a kernel that fuses gives the bits of its twins (the conv and dense tests
+    /// hold each pair), so an Eq. 5 update and a latent update at the AVX-512 level equal the
+    /// AVX2 level's bit for bit, whichever copy each kernel runs at either. Skipped (and says
+    /// so) on a CPU without AVX-512.
+    #[test]
+    fn the_avx512_level_updates_as_the_avx2_level_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        if !Simd::Avx512.supported() {
+            eprintln!("skipped: this CPU has no AVX-512, so there is no AVX-512 level to compare");
+            return;
+        }
+        let n = 12;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(6);
+        let frames: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
+        let (s, s_next) = frames.split_at(n * FRAME_LEN);
+        let (a, r, t, w) = (
+            vec![[0.3f32, -0.4]; n],
+            (0..n).map(|i| i as f32 - 5.0).collect::<Vec<_>>(),
+            vec![false; n],
+            vec![0.8f32; n],
+        );
+        let update = |simd: Simd| {
+            let mut l = learner();
+            l.simd = simd;
+            let mut out = Vec::new();
+            for _ in 0..2 {
+                let st = l
+                    .pixel_update(&PixelBatch {
+                        s: s.into(),
+                        s_next: s_next.into(),
+                        a: &a,
+                        r: &r,
+                        terminal: &t,
+                        weight: &w,
+                    })
+                    .unwrap();
+                out.extend(st.td_error.iter().map(|x| x.to_bits()));
+                l.update_target();
+            }
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            (out, bits(&l.nets.net), bits(&l.nets.target))
+        };
+        assert!(
+            update(Simd::Avx512) == update(Simd::Avx2),
+            "the AVX-512 and AVX2 levels differ"
+        );
     }
 
     /// Unpadded planes into padded ones (the inverse of `unpad_planes`).

@@ -13,9 +13,14 @@
 //!
 //! It is the same sum as the direct one, but rounded differently: the transforms add and
 //! subtract inputs before the multiplies. Every operation runs in a fixed order per tile, so
-//! results are bit-identical for any thread count, and for both levels that fuse: AVX-512 runs
-//! the plain loop ([`forward_impl`]) compiled for it, AVX2 its intrinsics copy
-//! ([`forward_avx2`]), and a unit test holds the two to the same bits. They differ from the
+//! results are bit-identical for any thread count, and for both levels that fuse: three copies
+//! give the same bits, the plain loop ([`forward_impl`]), the AVX2 intrinsics
+//! ([`forward_avx2`]) and the AVX-512 intrinsics ([`forward_avx512`]), held together by unit
+//! tests. The AVX2 level runs `forward_avx2`; the AVX-512 level runs `forward_avx512` where the
+//! layer has at least 8 input channels and `forward_avx2` below that
+//! ([`super::winograd_avx512_pays`]: measured, the wide copy's permutes cost more than its
+//! products save there); the plain loop runs only at the portable level (it was the AVX-512
+//! level's copy until 2026-12-21, 1.9x slower than `forward_avx2` on the same Zen 4). They differ from the
 //! direct sum (and the portable level, which rounds twice, from both) by float rounding, which
 //! the tests bound against an f64 reference. Used where [`super::winograd_pays`] says so.
 //!
@@ -377,4 +382,184 @@ pub unsafe fn forward_avx2(
             }
         }
     }
+}
+
+/// [`forward_avx512`]'s per-chunk buffers: `v[p][ci]` and `m[p][co]`, one register of 16 tiles.
+#[cfg(target_arch = "x86_64")]
+struct Avx512Scratch {
+    v: [[std::arch::x86_64::__m512; MAX_C]; 16],
+    m: [[std::arch::x86_64::__m512; MAX_C]; 16],
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    static SCRATCH512: std::cell::UnsafeCell<Box<Avx512Scratch>> = std::cell::UnsafeCell::new(
+        // SAFETY: all-zero bits are valid `__m512`s.
+        unsafe { Box::<Avx512Scratch>::new_zeroed().assume_init() },
+    );
+}
+
+/// [`forward_impl`] with AVX-512 intrinsics: the same operations per tile in the same order, so
+/// the same bits (a unit test holds it to [`forward_avx2`] and the plain loop).
+///
+/// A chunk's 16 tiles are one register's lanes, in order: `vpermt2ps` splits two registers of
+/// a row (32 columns) into its even and odd columns, and puts the output's columns back in
+/// order. The products run 8 output channels at a time (8 sums in flight, 32 registers leave
+/// room), a block of 4 where `co_pad` leaves one.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)] // ci, p index v and m alike
+pub unsafe fn forward_avx512(
+    inp: &[f32],
+    c_in: usize,
+    u: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    c_out: usize,
+    store: Store,
+) {
+    use std::arch::x86_64::*;
+    let co_pad = checked_co_pad(inp, c_in, u, bias, out, c_out, store);
+    let scratch = SCRATCH512.with(|s| s.get());
+    // SAFETY: the scratch is this thread's, and no other borrow of it is alive (this function
+    // does not recurse or call out while holding it). Every element read below is written
+    // first in the same call.
+    let Avx512Scratch { v, m } = unsafe { &mut **scratch };
+    let ip = inp.as_ptr();
+    let op = out.as_mut_ptr();
+    // Lane indices into (a, b), b's lanes counted from 16.
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    for ty in 0..H / 2 {
+        for tx0 in (0..W / 2).step_by(T) {
+            for ci in 0..c_in {
+                // SAFETY: rows 2ty + r <= H + 1 and columns up to 2·tx0 + 18 + 15 <= W + 1
+                // lie inside plane ci (H + 2 rows of PW = W + 2).
+                let base = unsafe { ip.add(ci * PLANE + 2 * ty * PW + 2 * tx0) };
+                // SAFETY: as above.
+                let ld = |r: usize, c: usize| unsafe { _mm512_loadu_ps(base.add(r * PW + c)) };
+                // Bᵀ d on 32 columns from `off`, then each row's even and odd columns.
+                let cols = |off: usize| {
+                    let (r0a, r0b) = (ld(0, off), ld(0, off + 16));
+                    let (r1a, r1b) = (ld(1, off), ld(1, off + 16));
+                    let (r2a, r2b) = (ld(2, off), ld(2, off + 16));
+                    let (r3a, r3b) = (ld(3, off), ld(3, off + 16));
+                    let t = [
+                        (_mm512_sub_ps(r0a, r2a), _mm512_sub_ps(r0b, r2b)),
+                        (_mm512_add_ps(r1a, r2a), _mm512_add_ps(r1b, r2b)),
+                        (_mm512_sub_ps(r2a, r1a), _mm512_sub_ps(r2b, r1b)),
+                        (_mm512_sub_ps(r1a, r3a), _mm512_sub_ps(r1b, r3b)),
+                    ];
+                    t.map(|(a, b)| {
+                        (
+                            _mm512_permutex2var_ps(a, even, b),
+                            _mm512_permutex2var_ps(a, odd, b),
+                        )
+                    })
+                };
+                let near = cols(0);
+                let far = cols(2);
+                for i in 0..4 {
+                    let (c0, c1) = near[i];
+                    let (c2, c3) = far[i];
+                    v[4 * i][ci] = _mm512_sub_ps(c0, c2);
+                    v[4 * i + 1][ci] = _mm512_add_ps(c1, c2);
+                    v[4 * i + 2][ci] = _mm512_sub_ps(c2, c1);
+                    v[4 * i + 3][ci] = _mm512_sub_ps(c1, c3);
+                }
+            }
+            for p in 0..16 {
+                // SAFETY: p · c_in · co_pad + c_in · co_pad <= u.len() (the assert).
+                let up = unsafe { u.as_ptr().add(p * c_in * co_pad) };
+                let mut co0 = 0;
+                while co0 < co_pad {
+                    // SAFETY: the block's weights ci · co_pad + co0 + j < c_in · co_pad.
+                    co0 += unsafe {
+                        if co_pad - co0 >= 8 {
+                            products512::<8>(&v[p], c_in, up, co_pad, co0, &mut m[p])
+                        } else {
+                            products512::<4>(&v[p], c_in, up, co_pad, co0, &mut m[p])
+                        }
+                    };
+                }
+            }
+            for co in 0..c_out {
+                let b = _mm512_set1_ps(bias.map_or(0.0, |b| b[co]));
+                let q = |i: usize, j: usize| m[4 * i + j][co];
+                let s0: [__m512; 4] = std::array::from_fn(|j| {
+                    _mm512_add_ps(_mm512_add_ps(q(0, j), q(1, j)), q(2, j))
+                });
+                let s1: [__m512; 4] = std::array::from_fn(|j| {
+                    _mm512_sub_ps(_mm512_sub_ps(q(1, j), q(2, j)), q(3, j))
+                });
+                let y = |s: &[__m512; 4]| {
+                    (
+                        _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(s[0], s[1]), s[2]), b),
+                        _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(s[1], s[2]), s[3]), b),
+                    )
+                };
+                for (r, s) in [s0, s1].iter().enumerate() {
+                    let (ev, od) = y(s);
+                    let row = [
+                        _mm512_permutex2var_ps(ev, lo, od),
+                        _mm512_permutex2var_ps(ev, hi, od),
+                    ];
+                    let off = co * PLANE + (2 * ty + r + 1) * PW + 2 * tx0 + 1;
+                    for (k, val) in row.into_iter().enumerate() {
+                        let at = off + 16 * k;
+                        let val = match store {
+                            Store::Linear => val,
+                            Store::Relu => _mm512_max_ps(val, _mm512_setzero_ps()),
+                            Store::Mask(mask) => {
+                                // SAFETY: `at` + 16 <= c_out · PLANE <= mask.len().
+                                let mk = unsafe { _mm512_loadu_ps(mask.as_ptr().add(at)) };
+                                let keep =
+                                    _mm512_cmp_ps_mask::<_CMP_GT_OQ>(mk, _mm512_setzero_ps());
+                                // val where mk > 0, else +0.0: the bits of the AND above.
+                                _mm512_maskz_mov_ps(keep, val)
+                            }
+                        };
+                        // SAFETY: interior row 2ty + r, columns 2·tx0 + 16k .. + 16 of channel
+                        // co < c_out: inside `out` (the assert).
+                        unsafe { _mm512_storeu_ps(op.add(at), val) };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `m[co0 + j] = Σ_ci u[ci][co0 + j] · v[ci]` for one tile position and `CB` output channels
+/// (ci in order, from 0, fused): [`products`] on 16 lanes. Returns `CB`.
+///
+/// # Safety
+/// `up` must hold `c_in · co_pad` weights, `co0 + CB <= co_pad <= MAX_C`, and the CPU have
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn products512<const CB: usize>(
+    v: &[std::arch::x86_64::__m512; MAX_C],
+    c_in: usize,
+    up: *const f32,
+    co_pad: usize,
+    co0: usize,
+    m: &mut [std::arch::x86_64::__m512; MAX_C],
+) -> usize {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_setzero_ps(); CB];
+    for (ci, &vc) in v.iter().enumerate().take(c_in) {
+        for (j, a) in acc.iter_mut().enumerate() {
+            // SAFETY: ci · co_pad + co0 + j < c_in · co_pad (the contract).
+            let w = _mm512_set1_ps(unsafe { *up.add(ci * co_pad + co0 + j) });
+            *a = _mm512_fmadd_ps(vc, w, *a);
+        }
+    }
+    m[co0..co0 + CB].copy_from_slice(&acc);
+    CB
 }

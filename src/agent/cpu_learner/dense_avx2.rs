@@ -5,6 +5,10 @@
 //! side. The twins' loops keep one chain of 8192 dependent multiply-adds per φ register (the
 //! encoder's dense layer) or leave their sums in memory; here several samples' chains share
 //! each weight load in registers. `super::tests` holds each to its twin's bits.
+//!
+//! The AVX-512 level runs these copies too for `enc_dense_many` and both backward passes (its
+//! own plain loops took 1.5-4x as long on a Zen 4, 2026-12-21), but its plain loop for
+//! `dec_dense_many` (25 µs for 4 samples against 38 here).
 #![allow(clippy::needless_range_loop)] // s, k, v and h name samples, rows, registers and halves
 
 use std::arch::x86_64::{
