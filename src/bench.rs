@@ -316,7 +316,9 @@ const LEARNER_WINDOWS: usize = 5;
 /// frames (`learner-ae`), and the latent critic + CACLA actor step (`learner-latent`). On the CPU
 /// the same two lines follow for burn's `flex` backend (`learner-ae-burn-flex`, ...) with the
 /// hand-written learner's speed-up over it, measured in the same run. Each line also has the
-/// ms per update of each of [`LEARNER_WINDOWS`] equal windows, and the fastest of them.
+/// ms per update of each of [`LEARNER_WINDOWS`] equal windows, and the fastest of them. On the
+/// CPU a `learner-ae-simd` line per SIMD level this CPU has follows ([`learner_levels`]), so
+/// that one run shows which level is the fastest here.
 ///
 /// With `pool` > 0 every Eq. 5 update draws its s and s′ (uniformly, sliced in place as `train`
 /// does) from a buffer of `pool` frames, as large as a replay buffer, instead of using the same
@@ -456,7 +458,8 @@ pub fn learner(
 /// `bench learner`'s line per SIMD level this CPU has (`learner-ae-simd`): the Eq. 5 update of
 /// the hand-written learner with every kernel at that level, the levels taking turns window by
 /// window in one run (so a shared machine's load hits them alike), with its GFLOP/s as a share
-/// of the level's own FMA peak ([`fma_peak`]'s loop on the learner's threads, 1 s per level).
+/// of the level's own FMA peak ([`fma_peak`]'s loop on the learner's threads, 1 s per level;
+/// `null` at the portable level, which has no FMA).
 /// `default` marks the level the learner picks ([`Simd::detect`](crate::agent::conv::Simd)).
 #[allow(clippy::too_many_arguments)]
 fn learner_levels(
@@ -520,10 +523,13 @@ fn learner_levels(
     }
     let mut lines = Vec::new();
     for (&simd, (n, secs, windows)) in levels.iter().zip(runs) {
-        let peak = fma_peak_at(simd, threads, 1.0)?["gflop_per_s"]
-            .as_f64()
-            .unwrap_or(f64::NAN);
         let gflop_s = flop * n as f64 / secs / 1e9;
+        // The portable level has no FMA, and its loop in `fma_loop` measures latency, not a peak.
+        let peak = if simd == Simd::Portable {
+            None
+        } else {
+            fma_peak_at(simd, threads, 1.0)?["gflop_per_s"].as_f64()
+        };
         lines.push(json!({
             "name": "learner-ae-simd",
             "simd": simd.name(),
@@ -535,7 +541,7 @@ fn learner_levels(
             "ms_per_update_fastest_window": windows.iter().copied().fold(f64::INFINITY, f64::min),
             "gflop_s": gflop_s,
             "fma_peak_gflop_s": peak,
-            "share_of_fma_peak": gflop_s / peak,
+            "share_of_fma_peak": peak.map(|p| gflop_s / p),
         }));
     }
     Ok(lines)
