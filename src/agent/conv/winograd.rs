@@ -19,10 +19,11 @@
 //! tests. The AVX2 level runs `forward_avx2`; the AVX-512 level runs `forward_avx512` where the
 //! layer has at least 8 input channels and `forward_avx2` below that
 //! ([`super::winograd_avx512_pays`]: measured, the wide copy's permutes cost more than its
-//! products save there); the plain loop runs only at the portable level (it was the AVX-512
-//! level's copy until 2026-12-21, 1.9x slower than `forward_avx2` on the same Zen 4). They differ from the
-//! direct sum (and the portable level, which rounds twice, from both) by float rounding, which
-//! the tests bound against an f64 reference. Used where [`super::winograd_pays`] says so.
+//! products save there); the plain loop runs only at the portable level (until 2026-12-21 it
+//! was the AVX-512 level's copy, one reason why that level's update took 2.3x as long as the
+//! AVX2 level's on a Zen 4, issue 36). They differ from the direct sum (and the portable
+//! level, which rounds twice, from both) by float rounding, which the tests bound against an
+//! f64 reference. Used where [`super::winograd_pays`] says so.
 //!
 //! The planes are walked in *chunks* of [`T`] tiles along a tile row (2 output rows, 32 output
 //! pixels), so a chunk's transformed inputs (`v`, 16 · c_in · T floats) and products (`m`)
