@@ -74,12 +74,10 @@ fn the_phi_a_state_run_stores_is_the_worlds_privileged_state() {
         ends += rows.len();
         for (e, want) in before.iter().enumerate() {
             let got = t.b_latent().get(stored + e);
-            for k in 0..STATE_DIM {
+            for (k, (g, w)) in got.phi.iter().zip(want).enumerate() {
                 assert!(
-                    (got.phi[k] - want[k]).abs() < 1e-5,
-                    "env {e}, entry {k}: stored {} against {}",
-                    got.phi[k],
-                    want[k]
+                    (g - w).abs() < 1e-5,
+                    "env {e}, entry {k}: stored {g} against {w}"
                 );
             }
             // φ′ is the state after the step: the next φ where the episode goes on.
