@@ -229,16 +229,9 @@ impl Preset {
     pub fn state() -> Self {
         Self {
             name: PresetName::State,
-            episodes: 10_000,
-            seeds: 5,
             first_seed: 101,
-            d_max: 7,
-            fig5_d_max: vec![1, 2, 7, 10],
-            fig5_seeds: None,
-            smoothing: 250,
-            convergence_window: 100,
-            scene: REPRODUCTION_SCENE.into(),
             base: state_config(),
+            ..Self::paper()
         }
     }
 
