@@ -154,6 +154,14 @@ pub struct TrainConfig {
     pub state_time: bool,
     /// The critic's target at a 50-step truncation: `bootstrap` (default) or `terminal`.
     pub time_limit: TimeLimit,
+    /// Whether an imagined rollout keeps its episode's clock (`crate::imagination::Clock`): a
+    /// rollout from step t takes at most T − t steps, and the step that reaches T is stored as
+    /// the real one there is (terminal under `time_limit = "terminal"`). Not in the paper, whose
+    /// rollouts know no time (false). Measured (protocol v8, docs/RESULTS.md): from a state
+    /// that holds t / T (`state_time`) and with the limit terminal, rollouts that run past T
+    /// bootstrap the critic from times no real transition reaches, and both LA test runs'
+    /// critics diverged.
+    pub imagined_time_limit: bool,
     /// Map r_int by its running minimum and maximum over the run's real transitions onto
     /// [−1, 1], 2(r − lo)/(hi − lo) − 1 (0 until hi > lo), before any `intrinsic_centering`.
     /// One reading of §V's "we scale the intrinsic reward to [−1, 1]"; off (false) keeps
@@ -192,6 +200,7 @@ impl Default for TrainConfig {
             observation: Observation::Pixels,
             state_time: true,
             time_limit: TimeLimit::Bootstrap,
+            imagined_time_limit: false,
             intrinsic_minmax: false,
             cacla: CaclaConfig::default(),
             per: PerConfig::default(),

@@ -22,6 +22,12 @@
 //! transition whose |r̂| reaches `imagined_terminal_reward` (a predicted grasp or topple) is
 //! terminal and ends its rollout. With the threshold 0 no imagined transition is terminal, as
 //! the paper's M_n and R_n predict no termination.
+//!
+//! A third rule is optional (`imagined_time_limit`, not in the paper): a rollout keeps the
+//! episode's clock ([`Clock`]). The imagined step that reaches the time limit T ends its
+//! rollout, and is terminal where the critic takes the limit as terminal (`time_limit =
+//! "terminal"`), as the real transition there is. Without it a rollout from step t > T − D_max
+//! imagines steps past T that no real episode has, and the critic bootstraps from them.
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
@@ -72,8 +78,18 @@ pub struct ImaginedTransition {
     pub depth: u32,
     /// n: the node whose model imagined it.
     pub node: NodeId,
-    /// 1 if |r̂_i| reached `imagined_terminal_reward` (the rollout ends with it), else 0.
+    /// 1 if |r̂_i| reached `imagined_terminal_reward`, or the step reached a terminal time limit
+    /// ([`Clock`]); the rollout ends with it. Else 0.
     pub terminal: u32,
+}
+
+/// The episode clock of each rollout (`imagined_time_limit`): how many steps are left before
+/// the time limit T from each environment's start φ_t (T − t, at least 1), and whether the step
+/// that reaches T is terminal (`time_limit = "terminal"`) or only ends the rollout.
+#[derive(Clone, Copy, Debug)]
+pub struct Clock<'a> {
+    pub steps_left: &'a [u32],
+    pub terminal: bool,
 }
 
 /// Rollout settings and one RNG per environment.
@@ -176,11 +192,33 @@ impl Imagination {
         &mut self,
         wm: &WorldModel,
         starts: &[(NodeId, Latent)],
+        actor: impl FnMut(&[Latent]) -> Vec<Action>,
+        eval: impl FnMut(&[Query], &mut Vec<[f32; OUT]>),
+        out: &mut Vec<ImaginedTransition>,
+    ) -> Vec<u32> {
+        self.rollouts_within(wm, starts, None, actor, eval, out)
+    }
+
+    /// [`Imagination::rollouts_with`] within the episodes' time limits, where `clock` is given
+    /// (`imagined_time_limit`): environment e's rollout takes at most `clock.steps_left[e]`
+    /// steps, and its step that reaches T is terminal when `clock.terminal`.
+    pub fn rollouts_within(
+        &mut self,
+        wm: &WorldModel,
+        starts: &[(NodeId, Latent)],
+        clock: Option<Clock>,
         mut actor: impl FnMut(&[Latent]) -> Vec<Action>,
         mut eval: impl FnMut(&[Query], &mut Vec<[f32; OUT]>),
         out: &mut Vec<ImaginedTransition>,
     ) -> Vec<u32> {
         assert_eq!(starts.len(), self.rngs.len(), "one start per environment");
+        if let Some(c) = clock {
+            assert_eq!(
+                c.steps_left.len(),
+                starts.len(),
+                "one clock per environment"
+            );
+        }
         let n = starts.len();
         let mut depth = vec![0u32; n];
         if self.kind == ImaginationKind::None || self.d_max == 0 {
@@ -227,7 +265,11 @@ impl Imagination {
                     self.rejected += 1;
                     continue;
                 };
-                let terminal = self.terminal_reward > 0.0 && reward.abs() >= self.terminal_reward;
+                // The step that reaches T (`clock`) ends the rollout; it is terminal where
+                // the critic takes the time limit as terminal.
+                let at_limit = clock.is_some_and(|c| level as u32 + 1 >= c.steps_left[e]);
+                let terminal = (self.terminal_reward > 0.0 && reward.abs() >= self.terminal_reward)
+                    || (at_limit && clock.is_some_and(|c| c.terminal));
                 out.push(ImaginedTransition {
                     phi: phi[e],
                     action: queries[k].action,
@@ -240,7 +282,7 @@ impl Imagination {
                 });
                 depth[e] += 1;
                 phi[e] = nexts[k];
-                if terminal {
+                if terminal || at_limit {
                     continue;
                 }
                 node[e] = m;
@@ -396,6 +438,63 @@ mod tests {
         assert_eq!((d, rejected), (vec![7, 0, 7], 1));
         assert!(out.iter().all(|t| t.terminal == 0));
         assert_eq!(first_of(&out, 0).next_phi[0], -0.4);
+    }
+
+    /// With a clock, a rollout ends at the step that reaches the time limit, which is terminal
+    /// only when the clock says so; the same draws give the same transitions up to there, and
+    /// no clock (`rollouts_with`) runs to D_max.
+    #[test]
+    fn a_rollout_stops_at_the_episodes_time_limit() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        let wm = trained(5, cfg.clone());
+        let starts = vec![(0, [0.2; LATENT_DIM]); 3];
+        let models = wm.models();
+        let run = |clock: Option<Clock>| {
+            let mut out = Vec::new();
+            let mut im = Imagination::new(ImaginationKind::Static, &cfg, 3, 1);
+            let d = im.rollouts_within(
+                &wm,
+                &starts,
+                clock,
+                zero_actor,
+                |q: &[Query], o: &mut Vec<[f32; OUT]>| models.evaluate_into(q, o),
+                &mut out,
+            );
+            (d, out)
+        };
+        let (free, all) = run(None);
+        assert_eq!(free, vec![7; 3]);
+        for terminal in [true, false] {
+            let left = [1, 3, 50];
+            let (d, out) = run(Some(Clock {
+                steps_left: &left,
+                terminal,
+            }));
+            assert_eq!(d, vec![1, 3, 7], "T − t caps the depth");
+            let last = |e: u32, depth: u32| {
+                out.iter()
+                    .find(|t| t.env == e && t.depth == depth)
+                    .unwrap()
+                    .terminal
+            };
+            assert_eq!((last(0, 0), last(1, 2)), (terminal as u32, terminal as u32));
+            assert!(out.iter().filter(|t| t.env == 2).all(|t| t.terminal == 0));
+            assert!(out
+                .iter()
+                .filter(|t| t.env == 1 && t.depth < 2)
+                .all(|t| t.terminal == 0));
+            // Up to the limit the rollouts are the unclocked ones (the same draws).
+            for t in &out {
+                let f = all
+                    .iter()
+                    .find(|u| u.env == t.env && u.depth == t.depth)
+                    .unwrap();
+                assert_eq!((f.phi, f.action, f.reward), (t.phi, t.action, t.reward));
+            }
+        }
     }
 
     #[test]

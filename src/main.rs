@@ -186,9 +186,10 @@ enum Cmd {
         out: Option<PathBuf>,
         /// Episodes of each run's held-out evaluation (its final mean action on glass
         /// placements no training or greedy episode used; kept in the run's held_out.json);
-        /// 0: none.
-        #[arg(long, default_value_t = lagrasp::report::HELD_OUT_EPISODES)]
-        held_out: usize,
+        /// 0: none. Default: the preset's (preset.toml's name: 4 for `smoke`, else 200), as
+        /// `reproduce` evaluates, so a sharded sweep's report equals one process's.
+        #[arg(long)]
+        held_out: Option<usize>,
         /// Also write the TensorBoard event files (DIR/tb/) of finished runs that have none
         /// (runs of versions before session 12); `train` writes them as it runs.
         #[arg(long)]
@@ -492,8 +493,9 @@ fn main() -> Result<()> {
                 }
             }
             let out = out.unwrap_or_else(|| dirs[0].clone());
-            let protocol = lagrasp::reproduce::Preset::of_report(&dirs, &out)?.protocol();
-            let s = lagrasp::report::report(&dirs, &out, &protocol, held_out)?;
+            let preset = lagrasp::reproduce::Preset::of_report(&dirs, &out)?;
+            let held_out = held_out.unwrap_or_else(|| preset.held_out_episodes());
+            let s = lagrasp::report::report(&dirs, &out, &preset.protocol(), held_out)?;
             print!("{}", s.table);
             eprintln!(
                 "{} finished runs; wrote {}/table1.md, fig4.png, fig5.png",

@@ -32,7 +32,7 @@ use crate::agent::learner::{Learner, LearnerBackend};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
 use crate::config::{TargetUpdates, TimeLimit, TrainConfig};
 use crate::gpu::ComputeDevice;
-use crate::imagination::{Imagination, ImaginationKind, ImaginedTransition};
+use crate::imagination::{Clock, Imagination, ImaginationKind, ImaginedTransition};
 use crate::render::{Renderer, FRAME_LEN};
 use crate::run_dir::{
     lock_run_dir, metrics_line, read_beyond, read_greedy, save_policy, write_beyond, EpisodeRow,
@@ -434,6 +434,16 @@ impl Trainer {
         let mut imagined: Vec<ImaginedTransition> = Vec::new();
         if self.env_steps >= self.cfg.imagination_starts {
             let starts: Vec<(u32, Latent)> = (0..n).map(|e| (report.nodes[e], phi[e])).collect();
+            // `imagined_time_limit`: T − t from φ_t (`episode_steps` counts this step, t + 1).
+            let max_steps = self.env.worlds()[0].scene().task.max_steps;
+            let steps_left: Vec<u32> = outs
+                .iter()
+                .map(|o| (max_steps + 1).saturating_sub(o.episode_steps).max(1))
+                .collect();
+            let clock = self.cfg.imagined_time_limit.then_some(Clock {
+                steps_left: &steps_left,
+                terminal: self.cfg.time_limit == TimeLimit::Terminal,
+            });
             let (mut actor_err, mut eval_err) = (None, None);
             let learner = &self.learner;
             let actor = |latents: &[Latent]| match learner.act_mean(latents) {
@@ -444,16 +454,25 @@ impl Trainer {
                 }
             };
             let depths = match &mut self.gpu_models {
-                None => self
-                    .imagination
-                    .rollouts(&self.world_model, &starts, actor, &mut imagined),
+                None => {
+                    let models = self.world_model.models();
+                    self.imagination.rollouts_within(
+                        &self.world_model,
+                        &starts,
+                        clock,
+                        actor,
+                        |q: &[Query], o: &mut Vec<[f32; OUT]>| models.evaluate_into(q, o),
+                        &mut imagined,
+                    )
+                }
                 Some(gpu) => {
                     // The GPU copy gets the models that changed since the last lockstep.
                     let dirty = self.world_model.take_dirty();
                     gpu.sync(self.world_model.models(), &dirty)?;
-                    self.imagination.rollouts_with(
+                    self.imagination.rollouts_within(
                         &self.world_model,
                         &starts,
+                        clock,
                         actor,
                         |q: &[Query], o: &mut Vec<[f32; OUT]>| {
                             if let Err(e) = gpu.evaluate_into(q, o) {

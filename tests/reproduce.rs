@@ -250,7 +250,8 @@ fn three_shards_side_by_side_give_the_same_tables_as_one_process() {
         !shared.join("table1.md").exists(),
         "a shard wrote the report"
     );
-    lagrasp(&["report", shared.to_str().unwrap(), "--held-out", "4"]);
+    // As scripts/slurm/report.sbatch calls it: the held-out count is the preset's.
+    lagrasp(&["report", shared.to_str().unwrap()]);
 
     let own: Vec<_> = (0..3).map(|i| base.join(format!("own-{i}"))).collect();
     finish(
@@ -276,6 +277,19 @@ fn three_shards_side_by_side_give_the_same_tables_as_one_process() {
             std::fs::read_to_string(merged.join(f)).unwrap(),
             want,
             "{f}, merged"
+        );
+    }
+
+    // Every run's held-out evaluation is the one process's (the smoke preset's 4 episodes).
+    for run in std::fs::read_dir(one.join("runs")).unwrap() {
+        let name = run.unwrap().file_name();
+        let path = |d: &std::path::Path| d.join("runs").join(&name).join("held_out.json");
+        let want = std::fs::read_to_string(path(&one)).unwrap();
+        assert!(want.contains("\"episodes\": 4"), "{want}");
+        assert_eq!(
+            std::fs::read_to_string(path(&shared)).unwrap(),
+            want,
+            "{name:?}: held_out.json"
         );
     }
 

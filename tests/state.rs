@@ -185,3 +185,58 @@ fn the_time_limit_is_terminal_only_where_the_config_says() {
         assert!(at_limit > 0, "no episode reached the limit");
     }
 }
+
+/// `imagined_time_limit`: a rollout from step t takes at most T − t steps, and under
+/// `time_limit = "terminal"` the imagined step that reaches T is stored terminal; without it
+/// only a predicted grasp or topple (|r̂| ≥ 5) ends a rollout as terminal. Random actions keep
+/// the real episodes the same in both runs.
+#[test]
+fn imagination_keeps_the_episodes_clock_where_the_config_says() {
+    let run = |clocked: bool| {
+        let cfg = TrainConfig {
+            variant: ImaginationKind::Static,
+            random_steps: u64::MAX,
+            time_limit: TimeLimit::Terminal,
+            imagined_time_limit: clocked,
+            ..state_config(7)
+        };
+        let scene = SceneSpec::embedded("nico_grasp_calibrated").unwrap();
+        let mut t = Trainer::new(cfg, &scene, &ComputeDevice::Cpu).unwrap();
+        let mut rows = Vec::new();
+        for _ in 0..110 {
+            rows.extend(t.step().unwrap());
+        }
+        let (mut at_limit, mut imagined) = (0, 0);
+        for i in 0..t.b_latent().len() {
+            let tr = t.b_latent().get(i);
+            if tr.imagined {
+                imagined += 1;
+                at_limit += (tr.terminal && tr.r.abs() < 5.0) as usize;
+            }
+        }
+        (rows, imagined, at_limit)
+    };
+    let (free, free_imagined, free_at_limit) = run(false);
+    let (clocked, clocked_imagined, clocked_at_limit) = run(true);
+    assert_eq!(
+        free_at_limit, 0,
+        "no clock: only a predicted reward is terminal"
+    );
+    assert!(clocked_at_limit > 0, "no rollout reached the time limit");
+    assert!(clocked_imagined < free_imagined);
+    let d_max = 7u32;
+    let mut long = 0;
+    for (f, c) in free.iter().zip(&clocked) {
+        assert_eq!((f.env, f.steps), (c.env, c.steps), "the same real episodes");
+        // Σ over the episode's steps t of min(D_max, T − t).
+        let bound: u32 = (0..c.steps).map(|t| d_max.min(50 - t)).sum();
+        assert!(
+            c.imagined as u32 <= bound,
+            "{} imagined in {} steps",
+            c.imagined,
+            c.steps
+        );
+        long += (c.steps == 50) as usize;
+    }
+    assert!(long > 0, "no episode reached the limit");
+}
