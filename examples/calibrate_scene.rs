@@ -1,4 +1,4 @@
-//! Scene calibration under §V's exploration noise (docs/RESULTS.md, "Calibrating the scene"):
+//! Scene calibration under §V's exploration noise (docs/history/2026-12-13-reproducing-v.md):
 //! the scripted oracle, a careful oracle (aims `margin`° short of the glass and closes within
 //! `tol`° of that aim; the best of six is printed) and uniform random actions, on SCENE with
 //! dotted-key overrides. Usage:

@@ -1,4 +1,4 @@
-//! Which success test credits only grips (docs/RESULTS.md, "Success means a grasp"): on every
+//! Which success test credits only grips (docs/history/2026-12-15-success-means-a-grasp.md): on every
 //! embedded scene, each combination of `task.check_direction` and `task.success_test`, with the
 //! real hand and with a hand that never closes (`hand.close_deg = -open_deg`, the one change),
 //! under uniform random actions, the scripted oracle, and the oracle under §V's σ = 0.35 noise.

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Two lagrasp binaries running the same bench at the same time, one core each, so that a shared
-# machine's load hits both alike (how session 17 compared learner changes; RESULTS).
+# machine's load hits both alike (how the learner changes of 2026-12-18 were compared:
+# docs/history/2026-12-18-eq5-update-bench-and-train.md).
 #
 #   scripts/paired-bench.sh BIN_A BIN_B bench train --envs 8 --seconds 20 --threads 1 --json --device cpu
 #   scripts/paired-bench.sh BIN_A BIN_B bench learner --seconds 5 --json --device cpu

@@ -10,12 +10,12 @@ cargo test --release --no-run "$@"
 echo "scripts/test.sh: the tests built in $((SECONDS - t0)) s"
 t1=$SECONDS
 # burn's autotune choices for lavapipe. With an empty cubecl store, a clean target/ tunes every
-# kernel shape of tests/gpu.rs's burn-wgpu learner on lavapipe: 30+ minutes of LLVM compiling
-# and timing candidates (docs/RESULTS.md, "Session 16"). The tests therefore use their own store,
-# `target/environment/lagrasp-tests.db`, seeded once from tests/fixtures/lavapipe-autotune.db
-# (the store tests/gpu.rs left on this project's machine). cubecl keys its choices by device
-# slot, not by adapter, so the seed stays out of the default store that `train`, `bench` and
-# `reproduce` use on a real GPU. `.ci/run` exports the same name for its GPU commands.
+# kernel shape of tests/gpu.rs's burn-wgpu learner on lavapipe: 30+ minutes of LLVM compiling and
+# timing candidates (docs/history/2026-12-18-ci-out-of-time.md). The tests therefore use their own
+# store, `target/environment/lagrasp-tests.db`, seeded once from tests/fixtures/lavapipe-autotune.db
+# (the store tests/gpu.rs left on this project's machine). cubecl keys its choices by device slot,
+# not by adapter, so the seed stays out of the default store that `train`, `bench` and `reproduce`
+# use on a real GPU. `.ci/run` exports the same name for its GPU commands.
 export CUBECL_ENVIRONMENT="${CUBECL_ENVIRONMENT:-lagrasp-tests}"
 store="target/environment/$CUBECL_ENVIRONMENT.db"
 if [ "$CUBECL_ENVIRONMENT" = lagrasp-tests ] && [ ! -e "$store" ]; then
@@ -26,10 +26,10 @@ fi
 if [ $# -gt 0 ]; then
   cargo test --release "$@"
 else
-  # The same suites as `cargo test --release`, with tests/gpu.rs beside the others rather than
-  # after them: on lavapipe its burn-wgpu tests spend most of their time in LLVM compiling
-  # kernels on one thread, one test at a time (docs/RESULTS.md, "Session 16"), and the other
-  # suites fill the other core.
+  # The same suites as `cargo test --release`, with tests/gpu.rs beside the others rather than after
+  # them: on lavapipe its burn-wgpu tests spend most of their time in LLVM compiling kernels on one
+  # thread, one test at a time (docs/history/2026-12-18-ci-out-of-time.md), and the other suites
+  # fill the other core.
   gpu_log=$(mktemp)
   cargo test --release --test gpu >"$gpu_log" 2>&1 &
   gpu_pid=$!

@@ -20,7 +20,7 @@ use crate::world_model::WorldModelConfig;
 pub enum TargetUpdates {
     /// One Polyak step per real transition (Algorithm 2 line 20).
     PerTransition,
-    /// One after every pixel and every latent update (sessions 1-9).
+    /// One after every pixel and every latent update (before 2026-12-15).
     PerUpdate,
 }
 
@@ -91,7 +91,7 @@ pub struct TrainConfig {
     /// When the target networks f′ and V′ take a Polyak step at rate τ (Algorithm 2 line 20:
     /// once per timestep of the one robot). `per-transition` (default, the paper): one step per
     /// real transition once B_pixel holds `learning_starts`, after that lockstep's updates, so
-    /// N environments give N steps per lockstep. `per-update` (sessions 1-9): one after every
+    /// N environments give N steps per lockstep. `per-update` (until 2026-12-13): one after every
     /// pixel and every latent update, 1 + 15 per transition at §V's ratios, an effective τ
     /// about 16 times the paper's.
     pub target_updates: TargetUpdates,
@@ -107,14 +107,14 @@ pub struct TrainConfig {
     /// encoder carries no state before ~2-3K autoencoder updates, and an actor that trains on a
     /// blind critic commits to parking the hand or to a blind reflex first (docs/RESULTS.md).
     pub random_steps: u64,
-    /// Environment steps (over all N environments) before which no imagination runs (neither
-    /// `la` nor `static`); the local models and the ITM learn from the first step as always.
-    /// 0 (the paper) imagines from the first step. Not in the paper. Measured (docs/RESULTS.md,
-    /// session 7): imagining from the first steps, from local models that have barely trained
-    /// on a latent that does not yet carry state, fills B_latent with transitions that pull the
-    /// shared critic away from the real returns (pixel critic loss 3.4 against `none`'s 0.75 at
-    /// env step 120), and its gradient into the encoder killed the encoder of `la`, seed 1
-    /// (φ's spread 2e-8 from env step 144 on, conv3 0% live at the end).
+    /// Environment steps (over all N environments) before which no imagination runs (neither `la`
+    /// nor `static`); the local models and the ITM learn from the first step as always. 0 (the
+    /// paper) imagines from the first step. Not in the paper. Measured (2026-12-13,
+    /// docs/history/2026-12-13-reproducing-v.md): imagining from the first steps, from local models
+    /// that have barely trained on a latent that does not yet carry state, fills B_latent with
+    /// transitions that pull the shared critic away from the real returns (pixel critic loss 3.4
+    /// against `none`'s 0.75 at env step 120), and its gradient into the encoder killed the encoder
+    /// of `la`, seed 1 (φ's spread 2e-8 from env step 144 on, conv3 0% live at the end).
     pub imagination_starts: u64,
     /// Weight of r_int in the reward the critic learns, r = r_ext + w·(r_int − b) (ICAC: 1).
     pub intrinsic_weight: f32,

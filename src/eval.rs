@@ -325,8 +325,8 @@ impl Tracer {
 
     /// The share of the episodes in `records` (those [`run_episodes_with`] kept) whose shoulder
     /// stayed within `tol_deg` of its angle at t = 0 in every recorded state: a policy parked at
-    /// its start (RESULTS, session 15: a mean action that closes the hand under
-    /// `close_motion = "hold"`, or pushes into the joint limit, is a fixed point there).
+    /// its start (docs/history/2026-12-17-why-v7-runs-park.md: a mean action that closes the hand
+    /// under `close_motion = "hold"`, or pushes into the joint limit, is a fixed point there).
     pub fn parked_share(&self, records: &[EpisodeRecord], tol_deg: f32) -> f64 {
         let mut moved = std::collections::HashMap::<(usize, usize), (f32, f32)>::new();
         for s in &self.steps {

@@ -190,7 +190,7 @@ enum Cmd {
         #[arg(long, default_value_t = lagrasp::report::HELD_OUT_EPISODES)]
         held_out: usize,
         /// Also write the TensorBoard event files (DIR/tb/) of finished runs that have none
-        /// (runs of versions before session 12); `train` writes them as it runs.
+        /// (runs of versions before 2026-12-16); `train` writes them as it runs.
         #[arg(long)]
         tensorboard: bool,
     },

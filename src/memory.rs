@@ -12,7 +12,7 @@ use crate::render::FRAME_LEN;
 /// Resident bytes of one environment: its rapier world (bodies, colliders, multibody, broad
 /// phase, contact graph), its scene handle, episode record and draw list. Measured with
 /// `cargo run --release --example env_memory` (the RSS growth of 4,096 worlds after three steps,
-/// divided): 79.4 KiB per world (session 11, the system allocator); 128 KiB leaves room for
+/// divided): 79.4 KiB per world (2026-12-16, the system allocator); 128 KiB leaves room for
 /// allocator slack and for contacts that later steps make.
 pub const ENV_BYTES: u64 = 128 << 10;
 

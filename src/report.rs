@@ -72,8 +72,9 @@ pub struct HeldOut {
     pub topple_rate: f64,
     pub mean_return: f64,
     /// The share of episodes in which the arm never left its start ([`PARKED_TOL_DEG`];
-    /// `Tracer::parked_share`): the greedy policy's fixed point (RESULTS, session 15). `None`
-    /// in files written before it existed, which are then evaluated again.
+    /// `Tracer::parked_share`): the greedy policy's fixed point
+    /// (docs/history/2026-12-17-why-v7-runs-park.md). `None` in files written before it existed,
+    /// which are then evaluated again.
     #[serde(default)]
     pub parked_rate: Option<f64>,
     /// The same placements under §V's exploration noise σ = [`HELD_OUT_NOISE`] around the
@@ -186,7 +187,7 @@ pub struct Episode {
     pub int_return: f64,
     pub imagined: f64,
     pub itm_nodes: f64,
-    /// `rollouts` and `capped_rollouts` (`None` in runs older than session 9, whose
+    /// `rollouts` and `capped_rollouts` (`None` in runs older than edad5d5 (2026-12-13), whose
     /// `metrics.csv` lacks them).
     pub rollouts: Option<(f64, f64)>,
 }

@@ -95,7 +95,8 @@ fn default_scene_name() -> String {
 }
 
 /// The reproduction's scene: the author code's 60° shoulder workspace (PAPER-NOTES), calibrated
-/// to §V's exploration noise (its header; sessions 1-6 used `nico_grasp_author`).
+/// to §V's exploration noise (its header; the runs before `runs/reproduce-v5` used
+/// `nico_grasp_author`).
 const REPRODUCTION_SCENE: &str = "nico_grasp_calibrated";
 
 impl Preset {
@@ -127,8 +128,8 @@ impl Preset {
     }
 
     /// Sized for this 2-core machine with `--jobs 2`: 3 seeds, 800 episodes per run (8% of the
-    /// paper's 10K), Fig. 5's D_max 1, 2 and 10 for seed 1 only (12 runs, since session 9; a
-    /// run takes 760-2,250 s here, as it grasps or holds back, and the 12 runs of
+    /// paper's 10K), Fig. 5's D_max 1, 2 and 10 for seed 1 only (12 runs, since a3ad1a8 of
+    /// 2026-12-13; a run takes 760-2,250 s here, as it grasps or holds back, and the 12 runs of
     /// `runs/reproduce-v6` took 2 h 31 min with `--jobs 2`, where all three seeds' 18 runs would
     /// take ≈ 3.6 h at the same mean; Fig. 5's curve at D_max 7 is Table I's three LA runs),
     /// the paper's update ratios (one encoder/decoder/critic update and 15 latent actor/critic
@@ -138,7 +139,7 @@ impl Preset {
     ///   The encoder carries no state before ~2-3K autoencoder updates, and an actor trained
     ///   on a blind critic first commits to parking the hand (Deep ICAC) or to a blind reflex
     ///   (LA) that short episodes then keep it from unlearning (docs/RESULTS.md);
-    /// - no imagination in those 3,000 steps (`imagination_starts`; since session 7). In
+    /// - no imagination in those 3,000 steps (`imagination_starts`; since 1cd4d46). In
     ///   `runs/reproduce-v5`, seed 1, LA and static imagined from the first steps, from barely
     ///   trained local models on a latent that did not yet carry state; the shared critic's
     ///   pixel loss was 3.4 against Deep ICAC's 0.75 at env step 120, and φ's spread fell to
@@ -155,7 +156,7 @@ impl Preset {
     ///   more than a grasp (+10, terminal), and both a grasp and a topple end that stream. At
     ///   weight 0.1 it is worth ≈ 2-7;
     /// - e_max = 6 in units of φ's running per-unit variance (`e_max_units = latent-variance`,
-    ///   since session 8) instead of 6 in φ's own units. Our φ spreads 2-6 per unit once the
+    ///   since ca5ebec) instead of 6 in φ's own units. Our φ spreads 2-6 per unit once the
     ///   encoder carries state, so two frames lie ≈ 300-1,000 apart (squared), and with the
     ///   absolute 6 the ITM of `runs/reproduce-v5`'s la-d7-s2 had 1,722 nodes after 300
     ///   episodes (≈ 2.5 transitions per node) and 3,136 after 800; a node imagines only after
@@ -163,7 +164,7 @@ impl Preset {
     ///   seed with the relative e_max had 84 nodes, three quarters of the transitions fell in
     ///   nodes past σ, and it imagined 0.26 per real step; in `runs/reproduce-v6`, LA's runs
     ///   ended with 91-174 nodes and imagined 0.40-2.27 per real step in their last 100
-    ///   episodes (docs/RESULTS.md, session 8).
+    ///   episodes (docs/history/2026-12-13-reproducing-v.md).
     ///
     /// Smoothing scales with the episodes (250 × 800 / 10K = 20).
     pub fn cpu() -> Self {

@@ -92,8 +92,8 @@ pub struct EpisodeRow {
 }
 
 /// The header of `metrics.csv`: one row per finished episode ([`EpisodeRow`]). `rollouts` and
-/// `capped_rollouts` were added in session 9, after the other columns; readers take columns by
-/// name, and older runs lack those two.
+/// `capped_rollouts` were added on 2026-12-13 (edad5d5), after the other columns; readers take
+/// columns by name, and older runs lack those two.
 pub const METRICS_HEADER: &str = "episode,env,ext_return,int_return,success,toppled,steps,imagined,itm_nodes,wall_s,rollouts,capped_rollouts";
 
 /// One `metrics.csv` row.
@@ -231,8 +231,8 @@ pub struct RunFiles {
 /// previous row of the losses and of φ's health, the counts since the run began of pixel and
 /// latent updates, target updates (`target_updates`), local-model steps (`model_steps`) and
 /// imagined rollouts ended at a step that was not stored (`imagined_rejected`: φ̂ or r̂ not
-/// finite, or φ̂ matched no node), and the ITM threshold. The last three were added in
-/// session 10; readers take columns by name.
+/// finite, or φ̂ matched no node), and the ITM threshold. The last three were added on
+/// 2026-12-15 (c235367); readers take columns by name.
 pub const LOSSES_HEADER: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected";
 
 /// The header of `eval.csv`: one row per greedy evaluation (`eval_every`), after `episodes`

@@ -80,7 +80,7 @@ pub struct TaskSpec {
     /// index finger touch the glass, rapier's active contact pairs, on every physics step of
     /// the check: fingers on both sides of it carry it). Every embedded scene uses `grip`:
     /// under `distance` a palm that pushed the glass along passed the test
-    /// (docs/RESULTS.md, "Success means a grasp").
+    /// (docs/history/2026-12-15-success-means-a-grasp.md).
     pub success_test: SuccessTest,
 }
 

@@ -18,7 +18,7 @@ use lagrasp::sim::VecEnv;
 /// also has 2 environments, as these do): one set of kernel shapes, the set that
 /// `tests/fixtures/lavapipe-autotune.db` holds burn's autotune choices for. cubecl's keys round
 /// the batch up to a power of 2, and each new set costs over 30 minutes of tuning on lavapipe
-/// (docs/RESULTS.md, "Session 16").
+/// (docs/history/2026-12-18-ci-out-of-time.md).
 const GPU_LEARNER_BATCH: usize = 8;
 
 /// Held by every test here that runs a burn-wgpu learner, so they run one after another. Where

@@ -445,7 +445,7 @@ fn updates_follow_algorithm_2_per_real_transition() {
     assert_eq!(l["latent_updates"], 15 * learning, "{l:?}");
     assert_eq!(l["model_steps"], 10 * l["env_steps"], "{l:?}");
     assert_eq!(l["imagined_rejected"], 0, "{l:?}");
-    // The readings of sessions 1-9: a target update after every update, 10 model steps per
+    // The readings before 2026-12-15: a target update after every update, 10 model steps per
     // node touched in a lockstep (fewer than 10 per transition when environments share a node).
     let old = TrainConfig {
         target_updates: lagrasp::config::TargetUpdates::PerUpdate,

@@ -346,8 +346,8 @@ fn bad_inputs_are_errors() {
 #[test]
 fn one_and_eight_environments_give_a_node_the_same_model_steps_per_transition() {
     // §V: 10 steps on M and R per timestep of the one robot. Eight transitions that reach one
-    // node in one lockstep give it 80 steps, as eight lone timesteps do; `per-node` (sessions
-    // 1-9) gave them 10.
+    // node in one lockstep give it 80 steps, as eight lone timesteps do; `per-node` (before
+    // 2026-12-15) gave them 10.
     let lin = Linear::new(4);
     let mut rng = Pcg64::seed_from_u64(5);
     let batch: Vec<(Latent, Action)> = (0..8)

@@ -4,8 +4,9 @@
 //! give its latent's scale, and ours depends on the encoder (φ is a ReLU output whose spread grows
 //! from ~4e-4 at initialisation to 1-2 per unit once the encoder carries state). At a per-unit
 //! spread s, two frames lie ≈ 2·16·s² apart (squared), so a fixed e_max = 6 makes the ITM add a
-//! node for about every second transition once s ≈ 1.5 (measured: docs/RESULTS.md, session 7),
-//! and no node lives long enough to reach σ predictions and imagine.
+//! node for about every second transition once s ≈ 1.5 (measured:
+//! docs/history/2026-12-13-reproducing-v.md), and no node lives long enough to reach σ predictions
+//! and imagine.
 //!
 //! The estimate is an exponentially weighted mean and variance per unit over every observed φ_t,
 //! with weight `max(rate, 1/count)`: a plain running mean and variance for the first 1/rate

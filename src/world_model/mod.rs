@@ -113,7 +113,7 @@ pub enum ImaginationScale {
 pub enum ModelSteps {
     /// `train_steps` per real transition that reached the node (§V).
     PerTransition,
-    /// `train_steps` per node touched in a lockstep (sessions 1-9).
+    /// `train_steps` per node touched in a lockstep (before 2026-12-15).
     PerNode,
 }
 
@@ -170,10 +170,10 @@ pub struct WorldModelConfig {
     pub adam_epsilon: f32,
     /// Optimisation steps on M_n and R_n per timestep (§V: 10), counted as `model_steps` says.
     pub train_steps: usize,
-    /// What `train_steps` is per. `per-transition` (default, §V: "10 steps per timestep" of
-    /// the one robot): each real transition that reached node n gives n `train_steps` steps,
-    /// so 8 environments in one node give it 80 and the steps per transition do not depend on
-    /// N. `per-node` (sessions 1-9): `train_steps` per node touched in a lockstep, however many
+    /// What `train_steps` is per. `per-transition` (default, §V: "10 steps per timestep" of the one
+    /// robot): each real transition that reached node n gives n `train_steps` steps, so 8
+    /// environments in one node give it 80 and the steps per transition do not depend on N.
+    /// `per-node` (before 2026-12-15): `train_steps` per node touched in a lockstep, however many
     /// transitions reached it, so a node shared by N environments trained N times less.
     pub model_steps: ModelSteps,
     /// Minibatch of each local-model step, drawn uniformly from the node's recent transitions
