@@ -3,7 +3,8 @@
 //! where a real episode never passes 1), and the critic's V on both. A critic that bootstraps
 //! from imagined states no real transition reaches shows up here as V(φ') far outside the
 //! returns' range [−10, 10]. docs/RESULTS.md has the figures. Usage:
-//! `cargo run --release --example latent_buffer -- RUN_DIR`.
+//! `cargo run --release --example latent_buffer -- RUN_DIR [K]` (K: print the K transitions
+//! of each kind with the largest |V(φ')|).
 use std::path::Path;
 
 use anyhow::Context;
@@ -35,6 +36,11 @@ fn main() -> anyhow::Result<()> {
         .nth(1)
         .context("usage: latent_buffer RUN_DIR")?;
     let dir = Path::new(&dir);
+    // How many of the transitions with the largest |V(φ')| to print (second argument).
+    let worst: usize = match std::env::args().nth(2) {
+        Some(k) => k.parse().context("the second argument is a count")?,
+        None => 0,
+    };
     let scene = SceneSpec::load(&dir.join("scene.toml"))?;
     let t = Trainer::resume(
         &dir.join("checkpoint.bin"),
@@ -51,7 +57,7 @@ fn main() -> anyhow::Result<()> {
         let phi: Vec<_> = ts.iter().map(|x| x.phi).collect();
         let next: Vec<_> = ts.iter().map(|x| x.phi_next).collect();
         let mut v = t.learner.value(&phi)?;
-        let mut v_next = t.learner.value(&next)?;
+        let v_next = t.learner.value(&next)?;
         let mut r: Vec<f32> = ts.iter().map(|x| x.r).collect();
         let mut time: Vec<f32> = ts.iter().map(|x| x.phi[7]).collect();
         let mut time_next: Vec<f32> = ts.iter().map(|x| x.phi_next[7]).collect();
@@ -75,9 +81,31 @@ fn main() -> anyhow::Result<()> {
         println!("  t/T of φ   {}", stats(&mut time));
         println!("  t/T of φ'  {}", stats(&mut time_next));
         println!("  V(φ)       {}", stats(&mut v));
-        println!("  V(φ')      {}", stats(&mut v_next));
+        println!("  V(φ')      {}", stats(&mut v_next.clone()));
         println!("  V(φ'), t/T of φ' > 1   {}", stats(&mut past));
         println!("  V(φ'), t/T of φ' <= 1  {}", stats(&mut within));
+        // The transitions whose V(φ') lies furthest from the returns' range, first 8 entries
+        // of φ and φ' (the state's layout: src/sim/state.rs).
+        let mut order: Vec<usize> = (0..ts.len()).collect();
+        order.sort_by(|&i, &j| v_next[j].abs().total_cmp(&v_next[i].abs()));
+        let row = |x: &[f32]| {
+            x[..8]
+                .iter()
+                .map(|v| format!("{v:5.2}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        for &i in order.iter().take(worst) {
+            let x = ts[i];
+            println!(
+                "  |V(φ')| {:8.2}  r {:6.2} terminal {}  φ [{}]  φ' [{}]",
+                v_next[i],
+                x.r,
+                x.terminal as u8,
+                row(&x.phi),
+                row(&x.phi_next)
+            );
+        }
     }
     Ok(())
 }

@@ -3,7 +3,10 @@
 # docs/probes-state-v8/configs/ at one seed and variant, at nice, into runs/probes/NAME-VARIANT-sSEED,
 # resumed if it was stopped; prints the run's summary JSON when it finishes.
 #
-#   scripts/probe.sh p0-base la 1 [--scene scenes/nico_grasp_calibrated.toml] [threads]
+#   scripts/probe.sh p0-base la 1 [threads]
+#
+# SCENE=FILE picks another scene; EPISODES=K overrides the config's episodes (and raises a
+# stopped run's target on resume).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 name=$1 variant=$2 seed=$3 threads=${4:-1}
@@ -18,7 +21,8 @@ trap 'rm -f "$cfg"' EXIT
 body=$(cat "$cfg")
 printf 'seed = %s\nvariant = "%s"\nthreads = %s\n%s\n' "$seed" "$variant" "$threads" "$body" >"$cfg"
 if [ -f "$out/checkpoint.bin" ]; then
-    nice -n 10 "$bin" train --resume "$out" --json
+    nice -n 10 "$bin" train --resume "$out" ${EPISODES:+--episodes "$EPISODES"} --json
 else
-    nice -n 10 "$bin" train --config "$cfg" --scene "$scene" --out "$out" --overwrite --json
+    nice -n 10 "$bin" train --config "$cfg" --scene "$scene" --out "$out" --overwrite \
+        ${EPISODES:+--episodes "$EPISODES"} --json
 fi
