@@ -23,7 +23,10 @@
 //! terminal and ends its rollout. With the threshold 0 no imagined transition is terminal, as
 //! the paper's M_n and R_n predict no termination.
 //!
-//! A third rule is optional (`imagined_time_limit`, not in the paper): a rollout keeps the
+//! Two more rules are optional (neither in the paper). `imagined_support`: a φ̂ further from
+//! every ITM node than that multiple of the ITM's insertion threshold is outside the states the
+//! agent has met, where V(φ̂) is an extrapolation; its step is not stored (unless terminal) and
+//! the rollout ends. `imagined_time_limit`: a rollout keeps the
 //! episode's clock ([`Clock`]). The imagined step that reaches the time limit T ends its
 //! rollout, and is terminal where the critic takes the limit as terminal (`time_limit =
 //! "terminal"`), as the real transition there is. Without it a rollout from step t > T − D_max
@@ -103,9 +106,12 @@ pub struct Imagination {
     actor_sigma: f32,
     clamp_latent: bool,
     terminal_reward: f32,
+    /// `imagined_support` (0: off; absent from checkpoints written before it).
+    #[serde(default)]
+    support: f32,
     rngs: Vec<Pcg64>,
-    /// Rollouts ended so far at an imagined step that was not stored: φ̂ or r̂ not finite, or
-    /// φ̂ matched no node ([`Self::rejected`]).
+    /// Rollouts ended so far at an imagined step that was not stored: φ̂ or r̂ not finite, φ̂
+    /// matched no node, or φ̂ lay outside the support (`imagined_support`) ([`Self::rejected`]).
     #[serde(default)]
     rejected: u64,
 }
@@ -126,6 +132,7 @@ impl Imagination {
             actor_sigma: cfg.actor_sigma,
             clamp_latent: cfg.clamp_imagined_latent,
             terminal_reward: cfg.imagined_terminal_reward,
+            support: cfg.imagined_support,
             rngs: (0..envs)
                 .map(|e| Pcg64::seed_from_u64(env_seed(seed ^ IMAGINATION_SEED_SALT, e as u64)))
                 .collect(),
@@ -134,7 +141,8 @@ impl Imagination {
     }
 
     /// Rollouts ended so far, over the run, at an imagined step that was not stored because
-    /// φ̂ or r̂ was not finite or φ̂ matched no ITM node (`losses.csv`'s `imagined_rejected`).
+    /// φ̂ or r̂ was not finite, φ̂ matched no ITM node, or φ̂ lay outside the real states'
+    /// support (`imagined_support`) (`losses.csv`'s `imagined_rejected`).
     pub fn rejected(&self) -> u64 {
         self.rejected
     }
@@ -156,6 +164,7 @@ impl Imagination {
             && self.actor_sigma == cfg.actor_sigma
             && self.clamp_latent == cfg.clamp_imagined_latent
             && self.terminal_reward == cfg.imagined_terminal_reward
+            && self.support == cfg.imagined_support
             && self.rngs.len() == envs
     }
 
@@ -255,13 +264,15 @@ impl Imagination {
                 })
                 .collect();
             let matched = wm.itm().nearest_batch(&nexts);
+        // `imagined_support`: the squared distance past which φ̂ lies outside the real states.
+        let support_sq = self.support * wm.threshold_sq();
             let mut still = Vec::with_capacity(active.len());
             for (k, &e) in active.iter().enumerate() {
                 let reward = outs[k][LATENT_DIM];
                 // A φ̂ or r̂ that is not finite (a non-finite φ̂ matches no node) ends the
                 // rollout before it is stored: B_latent holds only transitions a latent update
                 // can learn from.
-                let Some((m, _)) = matched[k].filter(|_| reward.is_finite()) else {
+                let Some((m, d2)) = matched[k].filter(|_| reward.is_finite()) else {
                     self.rejected += 1;
                     continue;
                 };
@@ -270,6 +281,12 @@ impl Imagination {
                 let at_limit = clock.is_some_and(|c| level as u32 + 1 >= c.steps_left[e]);
                 let terminal = (self.terminal_reward > 0.0 && reward.abs() >= self.terminal_reward)
                     || (at_limit && clock.is_some_and(|c| c.terminal));
+                // A non-terminal step to a φ̂ outside the real states' support would bootstrap
+                // the critic from an extrapolated V(φ̂): not stored, and the rollout ends.
+                if self.support > 0.0 && !terminal && d2 > support_sq {
+                    self.rejected += 1;
+                    continue;
+                }
                 out.push(ImaginedTransition {
                     phi: phi[e],
                     action: queries[k].action,
@@ -438,6 +455,56 @@ mod tests {
         assert_eq!((d, rejected), (vec![7, 0, 7], 1));
         assert!(out.iter().all(|t| t.terminal == 0));
         assert_eq!(first_of(&out, 0).next_phi[0], -0.4);
+    }
+
+    /// `imagined_support`: a non-terminal step to a φ̂ far from every node is not stored and
+    /// ends its rollout (counted as rejected); a terminal one there is stored; off, both run.
+    #[test]
+    fn a_step_outside_the_support_ends_its_rollout_unless_terminal() {
+        let cfg = WorldModelConfig {
+            e_max: 1e5,
+            ..Default::default()
+        };
+        let wm = trained(5, cfg.clone());
+        assert_eq!(wm.nodes(), 1);
+        let starts = vec![(0, [0.2; LATENT_DIM]); 3];
+        // At the first level: environment 0 steps far away (φ̂ = 5, d² ≈ 370), environment 1
+        // far away with a predicted topple (r̂ = −9), environment 2 near its start; later
+        // levels stay near.
+        let run = |support: f32| {
+            let (mut out, mut level) = (Vec::new(), 0);
+            let cfg = WorldModelConfig {
+                imagined_support: support,
+                ..cfg.clone()
+            };
+            let mut im = Imagination::new(ImaginationKind::Static, &cfg, 3, 1);
+            let d = im.rollouts_with(
+                &wm,
+                &starts,
+                zero_actor,
+                |q: &[Query], o: &mut Vec<[f32; OUT]>| {
+                    let mut row = [0.3f32; OUT];
+                    row[LATENT_DIM] = 0.0;
+                    o.clear();
+                    o.resize(q.len(), row);
+                    if level == 0 {
+                        o[0][..LATENT_DIM].fill(5.0);
+                        o[1][..LATENT_DIM].fill(5.0);
+                        o[1][LATENT_DIM] = -9.0;
+                    }
+                    level += 1;
+                },
+                &mut out,
+            );
+            (d, out, im.rejected())
+        };
+        // e_max² = 1e5: a support of 1e-3 puts the bound at d² = 100.
+        let (d, out, rejected) = run(1e-3);
+        assert_eq!((d, rejected), (vec![0, 1, 7], 1));
+        assert!(out.iter().all(|t| t.env != 0), "the far step is not stored");
+        assert_eq!((first_of(&out, 1).terminal, first_of(&out, 1).reward), (1, -9.0));
+        let (d, _, rejected) = run(0.0);
+        assert_eq!((d, rejected), (vec![7, 1, 7], 0));
     }
 
     /// With a clock, a rollout ends at the step that reaches the time limit, which is terminal

@@ -210,6 +210,16 @@ pub struct WorldModelConfig {
     /// an imagined grasp bootstraps from γ·V(φ̂') where a real one stops, and the rollout goes
     /// on from a final frame that real transitions never continue from.
     pub imagined_terminal_reward: f32,
+    /// An imagined φ̂ whose squared distance to its nearest ITM node exceeds this multiple of
+    /// the ITM's insertion threshold (where a real φ would get a node of its own) lies outside
+    /// the states the agent has met: unless its transition is terminal (its target does not
+    /// read V(φ̂)), the step is not stored and the rollout ends, counted in
+    /// `imagined_rejected`. 0: off (the paper, whose Algorithm 1 matches φ̂ to its best node at
+    /// any distance). Not in the paper. Measured (protocol v8, docs/RESULTS.md): imagined φ̂
+    /// past the real states' range (a tilt past toppling, a closure above 1) in non-terminal
+    /// transitions, where V is an extrapolation, and the critics of the LA test runs diverged
+    /// to |V| ≈ 10⁴ from returns in [−10, 10].
+    pub imagined_support: f32,
 }
 
 impl Default for WorldModelConfig {
@@ -243,6 +253,7 @@ impl Default for WorldModelConfig {
             // Half the terminal rewards' magnitude (§V: ±10): R_n's prediction is nearer a
             // grasp's or a topple's reward than the 0 of every other step.
             imagined_terminal_reward: 5.0,
+            imagined_support: 0.0,
         }
     }
 }
@@ -314,6 +325,12 @@ impl WorldModelConfig {
         range(
             "world_model.imagined_terminal_reward",
             self.imagined_terminal_reward as f64,
+            0.0,
+            1e6,
+        )?;
+        range(
+            "world_model.imagined_support",
+            self.imagined_support as f64,
             0.0,
             1e6,
         )?;
