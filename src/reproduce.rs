@@ -38,6 +38,11 @@ pub enum PresetName {
     /// §V's protocol with a perfect encoder (`observation = "state"`, issue 35): 10K episodes,
     /// the five test seeds of protocol v8 (docs/protocol-v8.md), minutes a run.
     State,
+    /// Protocol v9 (docs/protocol-v9.md): [`PresetName::State`]'s runs and config with
+    /// imagined steps kept within the real states' support (`world_model.imagined_support`).
+    #[serde(rename = "state-v9")]
+    #[value(name = "state-v9")]
+    StateV9,
 }
 
 impl PresetName {
@@ -48,6 +53,7 @@ impl PresetName {
             Self::Cpu => "cpu",
             Self::Smoke => "smoke",
             Self::State => "state",
+            Self::StateV9 => "state-v9",
         }
     }
 }
@@ -106,6 +112,7 @@ impl Preset {
             PresetName::Cpu => Self::cpu(),
             PresetName::Smoke => Self::smoke(),
             PresetName::State => Self::state(),
+            PresetName::StateV9 => Self::state_v9(),
         }
     }
 
@@ -234,6 +241,16 @@ impl Preset {
             base: state_config(),
             ..Self::paper()
         }
+    }
+
+    /// Protocol v9 (docs/protocol-v9.md, fixed after protocol v8's first test-seed runs): v8's
+    /// runs and config ([`Preset::state`]) with [`STATE_V9_SUPPORT`]. Its `none` runs are v8's
+    /// bit for bit (no imagination, nothing for the rule to act on).
+    pub fn state_v9() -> Self {
+        let mut p = Self::state();
+        p.name = PresetName::StateV9;
+        p.base.world_model.imagined_support = STATE_V9_SUPPORT;
+        p
     }
 
     /// Every run of the protocol: Table I's three variants at `d_max` for every seed, seed by
@@ -383,6 +400,10 @@ pub fn state_config() -> TrainConfig {
 
 /// e_max of the state observation's space ([`state_config`]).
 pub const STATE_E_MAX: f32 = 0.05;
+
+/// Protocol v9's `world_model.imagined_support`: an imagined φ̂ that the ITM would give a node
+/// of its own (further than e_max from every node) is outside the real states' support.
+pub const STATE_V9_SUPPORT: f32 = 1.0;
 
 /// One training run of a protocol.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -905,6 +926,22 @@ mod tests {
         assert!(!old.contains("first_seed"));
         let back: Preset = toml::from_str(&old).unwrap();
         assert_eq!(back, Preset::cpu());
+    }
+
+    /// Protocol v9 differs from v8 in `imagined_support` alone, and is saved and read back
+    /// under its own name.
+    #[test]
+    fn the_state_v9_preset_is_v8_with_imagination_kept_in_the_support() {
+        let (v8, v9) = (Preset::state(), Preset::state_v9());
+        assert_eq!(v9.runs(), v8.runs());
+        let mut base = v9.base.clone();
+        assert_eq!(base.world_model.imagined_support, 1.0);
+        base.world_model.imagined_support = v8.base.world_model.imagined_support;
+        assert_eq!(base, v8.base);
+        assert_eq!(v9.name.name(), "state-v9");
+        let back: Preset = toml::from_str(&toml::to_string(&v9).unwrap()).unwrap();
+        assert_eq!(back, v9);
+        assert!(!v9.same_protocol(&v8));
     }
 
     /// `--fig5-seeds K` keeps Table I's seeds and runs Fig. 5's other D_max values for seeds
