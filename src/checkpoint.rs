@@ -59,8 +59,9 @@ pub const MAGIC: [u8; 8] = *b"LGRSPCKP";
 /// whose payload did not change may still read older files ([`load_since`]). Version 9
 /// (2026-12-21): the trainer's config gained `observation`, `state_time`, `time_limit` and
 /// `intrinsic_minmax`, its state the real-transition buffer of `observation = "state"`, and
-/// r_int's baseline its running range.
-pub const FORMAT_VERSION: u32 = 9;
+/// r_int's baseline its running range. Version 10 (2026-12-24): the trainer's config gained
+/// `imagined_time_limit`, the world model's config and imagination `imagined_support`.
+pub const FORMAT_VERSION: u32 = 10;
 /// Bytes of the header before the payload.
 pub const HEADER_LEN: usize = 40;
 /// Longest kind string.
