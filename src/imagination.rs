@@ -264,8 +264,8 @@ impl Imagination {
                 })
                 .collect();
             let matched = wm.itm().nearest_batch(&nexts);
-        // `imagined_support`: the squared distance past which φ̂ lies outside the real states.
-        let support_sq = self.support * wm.threshold_sq();
+            // `imagined_support`: the squared distance past which φ̂ lies outside the real states.
+            let support_sq = self.support * wm.threshold_sq();
             let mut still = Vec::with_capacity(active.len());
             for (k, &e) in active.iter().enumerate() {
                 let reward = outs[k][LATENT_DIM];
@@ -502,7 +502,10 @@ mod tests {
         let (d, out, rejected) = run(1e-3);
         assert_eq!((d, rejected), (vec![0, 1, 7], 1));
         assert!(out.iter().all(|t| t.env != 0), "the far step is not stored");
-        assert_eq!((first_of(&out, 1).terminal, first_of(&out, 1).reward), (1, -9.0));
+        assert_eq!(
+            (first_of(&out, 1).terminal, first_of(&out, 1).reward),
+            (1, -9.0)
+        );
         let (d, _, rejected) = run(0.0);
         assert_eq!((d, rejected), (vec![7, 1, 7], 0));
     }

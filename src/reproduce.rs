@@ -648,6 +648,11 @@ pub const PLAN_STEPS_PER_S: f64 = 5.9;
 /// Environment steps per episode a plan assumes without a finished run (the same two runs:
 /// 31 and 40; the 50-step limit bounds it).
 pub const PLAN_STEPS_PER_EPISODE: f64 = 36.0;
+/// [`PLAN_STEPS_PER_S`] for a preset of `observation = "state"`: the mean of the 11 finished
+/// runs of `docs/reproduce-state-v8` (96-280 env steps/s, two to four runs at a time on 2 cores).
+pub const PLAN_STATE_STEPS_PER_S: f64 = 163.0;
+/// [`PLAN_STEPS_PER_EPISODE`] for a state preset (the same runs: 5.5-21.9).
+pub const PLAN_STATE_STEPS_PER_EPISODE: f64 = 13.6;
 
 /// One run of a plan (`reproduce --plan`).
 #[derive(Clone, Debug, Serialize)]
@@ -693,7 +698,16 @@ pub fn plan(
         }
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (rate, length, source) = if rates.is_empty() {
+    let state = preset.base.observation == crate::config::Observation::State;
+    let (rate, length, source) = if rates.is_empty() && state {
+        (
+            PLAN_STATE_STEPS_PER_S,
+            PLAN_STATE_STEPS_PER_EPISODE,
+            "no finished run in the folder: the rate of protocol v8's state runs on this \
+             project's 2-core machine"
+                .to_string(),
+        )
+    } else if rates.is_empty() {
         (
             PLAN_STEPS_PER_S,
             PLAN_STEPS_PER_EPISODE,
@@ -926,6 +940,19 @@ mod tests {
         assert!(!old.contains("first_seed"));
         let back: Preset = toml::from_str(&old).unwrap();
         assert_eq!(back, Preset::cpu());
+    }
+
+    /// Without a finished run, a plan assumes the rate of the preset's observation mode.
+    #[test]
+    fn a_plan_without_finished_runs_assumes_its_modes_rate() {
+        let out = std::env::temp_dir().join(format!("lagrasp-plan-{}", std::process::id()));
+        let (_, rate, length, _) = plan(&Preset::state(), &out, 1).unwrap();
+        assert_eq!(
+            (rate, length),
+            (PLAN_STATE_STEPS_PER_S, PLAN_STATE_STEPS_PER_EPISODE)
+        );
+        let (_, rate, _, _) = plan(&Preset::cpu(), &out, 1).unwrap();
+        assert_eq!(rate, PLAN_STEPS_PER_S);
     }
 
     /// Protocol v9 differs from v8 in `imagined_support` alone, and is saved and read back
