@@ -11,6 +11,13 @@
 //!
 //! Compare its GFLOP/s with `lagrasp bench fma-peak --threads 1`. Not a test; run it on a quiet
 //! machine.
+//!
+//! `-- --copies [SECONDS]` times instead every copy of each kernel that this CPU can run at the
+//! AVX-512 level, alternated round by round in this one process (so the host's load hits them
+//! alike): the AVX-512 level's route, the AVX2 level's copy, and for the Winograd passes of
+//! fewer than 8 input channels (which the route gives to the AVX2 copy) the AVX-512 copy as
+//! well. It prints µs per call, the fastest round of each, and marks a route that is more than
+//! 3% slower than the fastest copy (`conv.rs`'s "which copy runs where").
 
 use std::time::Instant;
 
@@ -40,34 +47,176 @@ fn rate(seconds: f64, mut f: impl FnMut()) -> f64 {
     n as f64 / t0.elapsed().as_secs_f64()
 }
 
+/// Fig. 1's seven 3x3 convs: (name, c_in, c_out). The encoder's (`e*`) forward passes run twice
+/// per sample (the target encoder repeats them on s′); `e1`, on the frame, needs no input
+/// gradient.
+const LAYERS: [(&str, usize, usize); 7] = [
+    ("e1", 3, 16),
+    ("e2", 16, 8),
+    ("e3", 8, 4),
+    ("d1", 4, 4),
+    ("d2", 4, 8),
+    ("d3", 8, 16),
+    ("d4", 16, 3),
+];
+
+/// A layer's random operands: input planes, output gradient planes, weights, bias and the
+/// flipped, transposed weights of its input gradient.
+struct Operands {
+    inp: Vec<f32>,
+    g_out: Vec<f32>,
+    w: Vec<f32>,
+    b: Vec<f32>,
+    wt: Vec<f32>,
+}
+
+fn operands(c_in: usize, c_out: usize, rng: &mut rand_pcg::Pcg64) -> Operands {
+    let inp = random_planes(c_in, rng);
+    let g_out = random_planes(c_out, rng);
+    let w: Vec<f32> = (0..c_out * c_in * 9)
+        .map(|_| rng.random_range(-0.3..0.3))
+        .collect();
+    let wt = conv::flip_transpose(&w, c_in, c_out);
+    Operands {
+        inp,
+        g_out,
+        w,
+        b: vec![0.1f32; c_out],
+        wt,
+    }
+}
+
+/// µs per call of each of `fs`, the fastest of `rounds` rounds of `seconds` each, the copies
+/// alternated within every round.
+fn alternated(seconds: f64, rounds: usize, fs: &mut [Box<dyn FnMut() + '_>]) -> Vec<f64> {
+    let mut best = vec![f64::INFINITY; fs.len()];
+    for _ in 0..rounds {
+        for (b, f) in best.iter_mut().zip(fs.iter_mut()) {
+            *b = b.min(1e6 / rate(seconds, f));
+        }
+    }
+    best
+}
+
+/// `--copies`: each conv kernel by every copy the AVX-512 level could run (module doc).
+fn copies(seconds: f64) {
+    if !Simd::Avx512.supported() {
+        println!("this CPU has no AVX-512: the AVX-512 level's copies cannot run here");
+        return;
+    }
+    let (wide, narrow) = (Simd::Avx512, Simd::Avx2);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+    let rounds = 3;
+    println!(
+        "one thread, {rounds} rounds of {seconds} s per copy, alternated; µs per call (fastest round)"
+    );
+    println!("layer  kernel       route (avx512 level)   avx2 level   avx512 copy, unrouted");
+    for (name, c_in, c_out) in LAYERS {
+        let Operands {
+            inp,
+            g_out,
+            w,
+            b,
+            wt,
+        } = operands(c_in, c_out, &mut rng);
+        let report = |kernel: &str, us: &[f64]| {
+            let fastest = us.iter().cloned().fold(f64::INFINITY, f64::min);
+            let slow = if us[0] > 1.03 * fastest {
+                "  <- route slower"
+            } else {
+                ""
+            };
+            let third = us.get(2).map_or("—".to_string(), |u| format!("{u:.1}"));
+            println!(
+                "{name:<6} {kernel:<12} {:>20.1}   {:>10.1}   {third:>21}{slow}",
+                us[0], us[1]
+            );
+        };
+        // The forward pass, by the route `conv::Kernel` takes for this shape.
+        let kernel_f = conv::Kernel::new(&w, c_in, c_out);
+        let kernel_t = conv::Kernel::new(&wt, c_out, c_in);
+        let u = conv::winograd_weights(&w, c_in, c_out);
+        let ut = conv::winograd_weights(&wt, c_out, c_in);
+        let (mut o1, mut o2, mut o3) = (
+            conv::planes(c_out),
+            conv::planes(c_out),
+            conv::planes(c_out),
+        );
+        let mut fs: Vec<Box<dyn FnMut()>> = vec![
+            Box::new(|| kernel_f.forward(wide, &inp, Some(&b), &mut o1, Store::Relu)),
+            Box::new(|| kernel_f.forward(narrow, &inp, Some(&b), &mut o2, Store::Relu)),
+        ];
+        if conv::winograd_pays(c_in, c_out) && !conv::winograd_avx512_pays(c_in) {
+            fs.push(Box::new(|| {
+                conv::forward_winograd_avx512_unrouted(
+                    &inp,
+                    c_in,
+                    &u,
+                    Some(&b),
+                    &mut o3,
+                    c_out,
+                    Store::Relu,
+                )
+            }));
+        }
+        report("forward", &alternated(seconds, rounds, &mut fs));
+        drop(fs);
+        if name != "e1" {
+            let (mut g1, mut g2, mut g3) =
+                (conv::planes(c_in), conv::planes(c_in), conv::planes(c_in));
+            let mut fs: Vec<Box<dyn FnMut()>> = vec![
+                Box::new(|| kernel_t.forward(wide, &g_out, None, &mut g1, Store::Mask(&inp))),
+                Box::new(|| kernel_t.forward(narrow, &g_out, None, &mut g2, Store::Mask(&inp))),
+            ];
+            if conv::winograd_pays(c_out, c_in) && !conv::winograd_avx512_pays(c_out) {
+                fs.push(Box::new(|| {
+                    conv::forward_winograd_avx512_unrouted(
+                        &g_out,
+                        c_out,
+                        &ut,
+                        None,
+                        &mut g3,
+                        c_in,
+                        Store::Mask(&inp),
+                    )
+                }));
+            }
+            report("input-grad", &alternated(seconds, rounds, &mut fs));
+        }
+        let (mut dw1, mut db1) = (vec![0.0f32; w.len()], vec![0.0f32; c_out]);
+        let (mut dw2, mut db2) = (vec![0.0f32; w.len()], vec![0.0f32; c_out]);
+        let mut fs: Vec<Box<dyn FnMut()>> = vec![
+            Box::new(|| conv::weight_grad(wide, &inp, c_in, &g_out, c_out, &mut dw1, &mut db1)),
+            Box::new(|| conv::weight_grad(narrow, &inp, c_in, &g_out, c_out, &mut dw2, &mut db2)),
+        ];
+        report("weight-grad", &alternated(seconds, rounds, &mut fs));
+    }
+}
+
 fn main() {
-    let seconds: f64 = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1.0);
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let copies_mode = args.first().is_some_and(|a| a == "--copies");
+    if copies_mode {
+        args.remove(0);
+    }
+    let seconds: f64 = args.first().and_then(|s| s.parse().ok()).unwrap_or(1.0);
+    if copies_mode {
+        return copies(seconds);
+    }
     let simd = Simd::detect();
     let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
-    // (name, c_in, c_out, forward passes per sample, input gradient needed)
-    let layers = [
-        ("e1", 3, 16, 2, false),
-        ("e2", 16, 8, 2, true),
-        ("e3", 8, 4, 2, true),
-        ("d1", 4, 4, 1, true),
-        ("d2", 4, 8, 1, true),
-        ("d3", 8, 16, 1, true),
-        ("d4", 16, 3, 1, true),
-    ];
     println!("simd {}, one thread, {seconds} s per kernel", simd.name());
     println!("layer  kernel       GFLOP/s  ms/update (batch 64)");
     let mut total_ms = 0.0;
-    for (name, c_in, c_out, fwd_per_sample, igrad) in layers {
-        let inp = random_planes(c_in, &mut rng);
-        let g_out = random_planes(c_out, &mut rng);
-        let w: Vec<f32> = (0..c_out * c_in * 9)
-            .map(|_| rng.random_range(-0.3..0.3))
-            .collect();
-        let b = vec![0.1f32; c_out];
-        let wt = conv::flip_transpose(&w, c_in, c_out);
+    for (name, c_in, c_out) in LAYERS {
+        let (fwd_per_sample, igrad) = (if name.starts_with('e') { 2 } else { 1 }, name != "e1");
+        let Operands {
+            inp,
+            g_out,
+            w,
+            b,
+            wt,
+        } = operands(c_in, c_out, &mut rng);
         let mut out = conv::planes(c_out);
         let mut g_in = conv::planes(c_in);
         let (mut dw, mut db) = (vec![0.0f32; w.len()], vec![0.0f32; c_out]);

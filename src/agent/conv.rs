@@ -22,13 +22,14 @@
 //! `cpu_learner::tests` a whole update at one level to the other). A level may therefore run
 //! another level's copy of a kernel where that one is faster; which copy runs is fixed by the
 //! level and the layer's shape, never by timing at run time, so a run's bits never depend on
-//! the machine's load. At the AVX-512 level (measured on a Zen 4, 2026-12-21, both copies
-//! alternated in one process; `docs/RESULTS.md`, "the learner on AVX-512"):
+//! the machine's load. At the AVX-512 level (measured on a Zen 4, 2026-12-21, and on a Zen 5,
+//! 2026-12-24, the copies alternated in one process, `examples/conv_layers --copies`;
+//! `docs/RESULTS.md`, "the learner on AVX-512"):
 //!
 //! | kernel | AVX-512 level runs | AVX2 level runs |
 //! |---|---|---|
-//! | Winograd forward / input gradient, c_in ≥ 8 | AVX-512 intrinsics (`winograd::forward_avx512`) | AVX2 intrinsics |
-//! | Winograd, c_in < 8 ([`winograd_avx512_pays`]) | AVX2 intrinsics (`winograd::forward_avx2`) | AVX2 intrinsics |
+//! | Winograd forward / input gradient | AVX-512 intrinsics (`winograd::forward_avx512`) | AVX2 intrinsics |
+//! | the same, c_in < 8, on a CPU that splits 512-bit instructions (Zen 4; [`winograd_avx512_pays`]) | AVX2 intrinsics (`winograd::forward_avx2`) | AVX2 intrinsics |
 //! | direct forward / input gradient (d1) | plain loop compiled for AVX-512 (64-pixel rows) | plain loop for AVX2 |
 //! | weight gradient | AVX-512 intrinsics (`wgrad_avx512`: 27 sums in registers) | AVX2 intrinsics |
 //! | `enc_dense_many`, both dense backward passes | AVX2 intrinsics (`cpu_learner::dense_avx2`) | AVX2 intrinsics |
@@ -281,15 +282,41 @@ pub fn winograd_pays(c_in: usize, c_out: usize) -> bool {
 }
 
 /// Whether the AVX-512 level runs [`winograd`]'s AVX-512 copy for a layer of `c_in` input
-/// channels, the AVX2 copy otherwise (both give the same bits). Per chunk, the input transform
-/// costs per input channel and its lane-crossing permutes (`vpermt2ps`) cost more than AVX2's
-/// in-lane shuffles, while the products gain from 16 lanes per instruction, so the wide copy
-/// pays from 8 input channels on: one thread, Zen 4, both copies alternated in one process
-/// (2026-12-21; µs per call, AVX-512 against AVX2): 33.9/35.8 (16 → 8), 11.0/12.0 (8 → 4),
-/// 31.8/34.7 (8 → 16), 11.1/12.4 (8 → 4, Mask), 20.9/21.1 (16 → 3); but 18.3/17.9 (3 → 16),
-/// 13.1/12.7 (4 → 8, Mask), 12.7/12.1 (4 → 8). Fixed by the shape alone.
+/// channels, the AVX2 copy otherwise (both give the same bits, so the choice is one of speed
+/// alone). Per chunk, the input transform costs per input channel and its lane-crossing permutes
+/// (`vpermt2ps`) cost more than AVX2's in-lane shuffles, while the products gain from 16 lanes
+/// per instruction. Where the CPU executes a 512-bit instruction as two 256-bit halves
+/// ([`avx512_double_pumped`]: AMD Zen 4), the wide copy pays from 8 input channels on: one
+/// thread, both copies alternated in one process (2026-12-21; µs per call, AVX-512 against
+/// AVX2): 33.9/35.8 (16 → 8), 11.0/12.0 (8 → 4), 31.8/34.7 (8 → 16), 11.1/12.4 (8 → 4, Mask),
+/// 20.9/21.1 (16 → 3); but 18.3/17.9 (3 → 16), 13.1/12.7 (4 → 8, Mask), 12.7/12.1 (4 → 8).
+/// Where it has full-width 512-bit units (AMD Zen 5, Intel's AVX-512 cores), it pays on every
+/// shape: Zen 5, 2026-12-24, `examples/conv_layers --copies` (fastest of 3 alternated rounds):
+/// 10.8/15.4 (3 → 16), 7.9/11.0 (4 → 8, Mask), 6.6/9.9 (4 → 8), 11.2/16.2 (3 → 16, Mask).
+/// Fixed by the shape and the CPU's model, never by timing, so a run's bits do not depend on the
+/// machine's load (nor on this choice).
 pub fn winograd_avx512_pays(c_in: usize) -> bool {
-    c_in >= 8
+    c_in >= 8 || !avx512_double_pumped()
+}
+
+/// Whether this CPU runs a 512-bit instruction as two 256-bit halves: AMD's family 0x19 (Zen 3
+/// and Zen 4; only Zen 4 has AVX-512). Read once from CPUID; false off x86-64.
+pub fn avx512_double_pumped() -> bool {
+    static PUMPED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *PUMPED.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::__cpuid;
+            #[allow(unused_unsafe)]
+            // SAFETY: CPUID exists on every x86-64 CPU; leaves 0 and 1 always exist.
+            let (v, f) = unsafe { (__cpuid(0), __cpuid(1)) };
+            let amd = (v.ebx, v.edx, v.ecx) == (0x6874_7541, 0x6974_6e65, 0x444d_4163); // "AuthenticAMD"
+            let family = ((f.eax >> 8) & 0xf) + ((f.eax >> 20) & 0xff);
+            amd && family == 0x19
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    })
 }
 
 impl Kernel {
@@ -352,6 +379,29 @@ pub fn forward_winograd(
         return unsafe { winograd::forward_avx2(inp, c_in, u, bias, out, c_out, store) };
     }
     forward_winograd_generic(simd, inp, c_in, u, bias, out, c_out, store)
+}
+
+/// [`forward_winograd`]'s AVX-512 copy whatever the layer's shape (the route takes it only where
+/// [`winograd_avx512_pays`]), for `examples/conv_layers` to time it against the AVX2 copy on
+/// the shapes the route gives to the latter. Falls back to [`forward_winograd`] where the CPU
+/// lacks AVX-512.
+#[doc(hidden)]
+#[allow(clippy::too_many_arguments)]
+pub fn forward_winograd_avx512_unrouted(
+    inp: &[f32],
+    c_in: usize,
+    u: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    c_out: usize,
+    store: Store<'_>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if Simd::Avx512.supported() {
+        // SAFETY: `supported` found AVX-512F.
+        return unsafe { winograd::forward_avx512(inp, c_in, u, bias, out, c_out, store) };
+    }
+    forward_winograd(Simd::detect(), inp, c_in, u, bias, out, c_out, store)
 }
 
 per_level! {

@@ -16,10 +16,11 @@
 //! results are bit-identical for any thread count, and for both levels that fuse: three copies
 //! give the same bits, the plain loop ([`forward_impl`]), the AVX2 intrinsics
 //! ([`forward_avx2`]) and the AVX-512 intrinsics ([`forward_avx512`]), held together by unit
-//! tests. The AVX2 level runs `forward_avx2`; the AVX-512 level runs `forward_avx512` where the
-//! layer has at least 8 input channels and `forward_avx2` below that
-//! ([`super::winograd_avx512_pays`]: measured, the wide copy's permutes cost more than its
-//! products save there); the plain loop runs only at the portable level (until 2026-12-21 it
+//! tests. The AVX2 level runs `forward_avx2`; the AVX-512 level runs `forward_avx512`, except
+//! for layers of fewer than 8 input channels on a CPU that splits 512-bit instructions in two
+//! (Zen 4), which run `forward_avx2` ([`super::winograd_avx512_pays`]: measured, the wide copy's
+//! permutes cost more than its products save there; on a Zen 5 it is 1.4x faster on those
+//! layers too); the plain loop runs only at the portable level (until 2026-12-21 it
 //! was the AVX-512 level's copy, one reason why that level's update took 2.3x as long as the
 //! AVX2 level's on a Zen 4, issue 36). They differ from the direct sum (and the portable
 //! level, which rounds twice, from both) by float rounding, which the tests bound against an
