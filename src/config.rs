@@ -131,9 +131,29 @@ pub struct TrainConfig {
     /// frame spread of ≈ 4e-4, and the first ~25 autoencoder updates push 6-10 of the 16 units
     /// below 0 for every frame, where a ReLU unit gets no gradient and stays dead; a learning-
     /// rate warm-up and He initialisation did not prevent it, a bias of 1.0 did (14-16 units
-    /// alive after 500 updates). Goodfellow et al. (2016, §6.3.1) advise a positive bias so
-    /// that ReLU units start active.
+    /// alive after 500 updates, seed 1). Goodfellow et al. (2016, §6.3.1) advise a positive bias
+    /// so that ReLU units start active. Measured again over 20 seeds (issue 37,
+    /// docs/RESULTS.md "why φ dies in the first Eq. 5 updates", `examples/latent_probe.rs probe`, the v7 pixel config): after
+    /// 500 Eq. 5 updates, 1.0 leaves 12 of the 20 seeds below 12 live units (1-11), 3.0 two
+    /// (3 and 8), 10.0 none, but at 5.0 and 10.0 seed 1's conv3 dies instead and its 16 live
+    /// units are constants. Why: Adam's early steps move every unit's pre-activation by
+    /// ≈ 0.3-0.7 per update for every frame alike (see `cacla.latent_lr_scale`), and a bias
+    /// only moves the death to the layer below; `cacla.encoder_delay` is the fix. The default
+    /// stays 1.0, the runs made so far.
     pub latent_bias_init: f32,
+    /// `train` says so in its log, and flags the `losses.csv` row (`latent_low` = 1), when φ
+    /// has fewer than this many live units of 16 at the row's step (live: > 0 for one of the N
+    /// environments' frames; [`crate::run_state::latent_health`]); 0 never flags. Under
+    /// `observation = "state"` φ is not an encoder's and nothing is flagged. Not in the paper.
+    /// Measured (issue 37, docs/RESULTS.md "why φ dies in the first Eq. 5 updates", `examples/latent_probe.rs`): a unit that
+    /// dies stays dead (a ReLU at 0 for every frame gets no gradient); over 20 seeds of the v7
+    /// pixel config with `cacla.encoder_delay = 100` no step of the first 500 Eq. 5 updates had
+    /// fewer than 14 live units, without it twelve seeds ended with 1-11. 12 is issue 37's goal:
+    /// below it the run measures a half-blind agent.
+    /// It changes no training, so the checkpoint does not hold it (its format is unchanged): a
+    /// resumed run takes it from its `config.toml`.
+    #[serde(with = "text_only_live_floor")]
+    pub latent_live_floor: usize,
     /// Checkpoint every K finished episodes (and at the end).
     pub checkpoint_every: usize,
     /// Greedy evaluation every K finished episodes (0 = none). Not in the paper: the actor's
@@ -193,6 +213,7 @@ impl Default for TrainConfig {
             intrinsic_weight: 1.0,
             intrinsic_centering: 0,
             latent_bias_init: 1.0,
+            latent_live_floor: DEFAULT_LATENT_LIVE_FLOOR,
             checkpoint_every: 100,
             eval_every: 100,
             eval_episodes: 50,
@@ -205,6 +226,33 @@ impl Default for TrainConfig {
             cacla: CaclaConfig::default(),
             per: PerConfig::default(),
             world_model: WorldModelConfig::default(),
+        }
+    }
+}
+
+/// [`TrainConfig::latent_live_floor`]'s default.
+pub const DEFAULT_LATENT_LIVE_FLOOR: usize = 12;
+
+/// [`TrainConfig::latent_live_floor`] in text formats (the TOML of `config.toml`, JSON) only:
+/// a binary format (bincode, the checkpoint's) writes nothing and reads the default, so the
+/// checkpoint's layout is that of the configs before the field.
+mod text_only_live_floor {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &usize, s: S) -> Result<S::Ok, S::Error> {
+        if s.is_human_readable() {
+            v.serialize(s)
+        } else {
+            s.serialize_unit()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+        if d.is_human_readable() {
+            usize::deserialize(d)
+        } else {
+            <()>::deserialize(d)?;
+            Ok(super::DEFAULT_LATENT_LIVE_FLOOR)
         }
     }
 }
@@ -317,6 +365,12 @@ impl TrainConfig {
             -100.0,
             100.0,
         )?;
+        int(
+            "latent_live_floor",
+            self.latent_live_floor,
+            0,
+            crate::world_model::LATENT_DIM,
+        )?;
         int("checkpoint_every", self.checkpoint_every, 1, usize::MAX)?;
         if self.eval_every > 0 {
             int("eval_episodes", self.eval_episodes, 1, 1_000_000)?;
@@ -330,6 +384,12 @@ impl TrainConfig {
         float("cacla.lambda_rec", c.lambda_rec as f64, 0.0, 1e6)?;
         float("cacla.lambda_critic", c.lambda_critic as f64, 0.0, 1e6)?;
         float_open_lo("cacla.adam_eps", c.adam_eps as f64, 0.0, 1.0)?;
+        float_open_lo(
+            "cacla.latent_lr_scale",
+            c.latent_lr_scale as f64,
+            0.0,
+            100.0,
+        )?;
         float("cacla.actor_out_init", c.actor_out_init as f64, 0.0, 10.0)?;
         float("per.alpha", self.per.alpha, 0.0, 1.0)?;
         float("per.beta0", self.per.beta0, 0.0, 1.0)?;
@@ -416,6 +476,41 @@ mod tests {
         assert!(bad.validate().unwrap_err().to_string().contains("batch"));
     }
 
+    /// `latent_live_floor` and `cacla.latent_lr_scale` are in the TOML but not in the
+    /// checkpoint's bincode, whose bytes are
+    /// those of a config without it: a checkpoint of the running v8/v9 runs still loads.
+    #[test]
+    fn latent_live_floor_is_text_only() {
+        use bincode::Options;
+        let opts = || {
+            bincode::DefaultOptions::new()
+                .with_fixint_encoding()
+                .with_little_endian()
+        };
+        let c = TrainConfig {
+            latent_live_floor: 5,
+            cacla: CaclaConfig {
+                latent_lr_scale: 0.1,
+                encoder_delay: 50,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let toml_back: TrainConfig = toml::from_str(&c.to_toml().unwrap()).unwrap();
+        assert_eq!(toml_back.latent_live_floor, 5);
+        assert_eq!(toml_back.cacla.latent_lr_scale, 0.1);
+        assert_eq!(toml_back.cacla.encoder_delay, 50);
+        let d = TrainConfig::default();
+        let (a, b) = (opts().serialize(&c).unwrap(), opts().serialize(&d).unwrap());
+        assert_eq!(a, b, "the floor changed the binary layout");
+        let back: TrainConfig = opts().deserialize(&a).unwrap();
+        assert_eq!(back, d);
+        // A config.toml from before the field reads the default.
+        let old: TrainConfig = toml::from_str("seed = 3").unwrap();
+        assert_eq!(old.latent_live_floor, DEFAULT_LATENT_LIVE_FLOOR);
+        assert_eq!(old.cacla.latent_lr_scale, 1.0);
+    }
+
     /// Issue 19's cases: each value is refused with the field's name, from a file.
     #[test]
     fn non_finite_and_out_of_range_values_are_refused_by_name() {
@@ -436,6 +531,9 @@ mod tests {
             ("exploration_sigma = inf", "exploration_sigma"),
             ("envs = 0", "envs"),
             ("learning_starts = 1000000", "learning_starts"),
+            ("latent_live_floor = 17", "latent_live_floor"),
+            ("[cacla]\nlatent_lr_scale = 0.0", "cacla.latent_lr_scale"),
+            ("[cacla]\nlatent_lr_scale = nan", "cacla.latent_lr_scale"),
             (
                 "[world_model]\nactor_sigma = nan",
                 "world_model.actor_sigma",

@@ -212,6 +212,9 @@ pub struct LossesRow {
     pub target_updates: u64,
     pub model_steps: u64,
     pub imagined_rejected: u64,
+    /// φ had fewer live units than `latent_live_floor` at the row's step (`None` under
+    /// `observation = "state"`: an empty field).
+    pub latent_low: Option<bool>,
 }
 
 /// CSV writers of a run directory, and its TensorBoard event file ([`crate::tensorboard`]): a
@@ -225,6 +228,9 @@ pub struct RunFiles {
     /// The `metrics.csv` lines of the lockstep being logged (its events go out with its
     /// `losses.csv` line).
     lockstep: Vec<String>,
+    /// Whether `losses.csv` has the `latent_low` column (a run resumed from a file written
+    /// before it goes on without).
+    losses_low: bool,
 }
 
 /// The header of `losses.csv`: one row per step that ended an episode. The means since the
@@ -232,8 +238,14 @@ pub struct RunFiles {
 /// latent updates, target updates (`target_updates`), local-model steps (`model_steps`) and
 /// imagined rollouts ended at a step that was not stored (`imagined_rejected`: φ̂ or r̂ not
 /// finite, or φ̂ matched no node), and the ITM threshold. The last three were added on
-/// 2026-12-15 (c235367); readers take columns by name.
-pub const LOSSES_HEADER: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected";
+/// 2026-12-15 (c235367); readers take columns by name. `latent_low` (2026-12-24, issue 37): 1
+/// where φ had fewer live units than `latent_live_floor` at the row's step, else 0 (empty under
+/// `observation = "state"`); a resumed run whose file has the header before it
+/// ([`LOSSES_HEADER_BEFORE_LOW`]) goes on without the column.
+pub const LOSSES_HEADER: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected,latent_low";
+
+/// `losses.csv`'s header before `latent_low` (runs started before 2026-12-24).
+pub const LOSSES_HEADER_BEFORE_LOW: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected";
 
 /// The header of `eval.csv`: one row per greedy evaluation (`eval_every`), after `episodes`
 /// training episodes and `env_steps` environment steps.
@@ -261,6 +273,7 @@ impl RunFiles {
             dir: dir.to_path_buf(),
             tb: None,
             lockstep: Vec::new(),
+            losses_low: true,
         };
         // The headers are in the files from the start (a run read before its first episode).
         files.flush()?;
@@ -291,7 +304,14 @@ impl RunFiles {
                 .with_context(|| format!("cannot reopen {}", p.display()))?;
             Ok(BufWriter::new(f))
         };
+        let losses_path = dir.join("losses.csv");
+        let losses_low = std::fs::read_to_string(&losses_path)
+            .with_context(|| format!("cannot read {} to resume", losses_path.display()))?
+            .lines()
+            .next()
+            .is_some_and(|h| h.split(',').any(|c| c == "latent_low"));
         Ok(Self {
+            losses_low,
             metrics: keep("metrics.csv", metrics_rows)?,
             losses: keep("losses.csv", losses_rows)?,
             eval: keep("eval.csv", eval_rows)?,
@@ -341,6 +361,12 @@ impl RunFiles {
             r.model_steps,
             r.imagined_rejected
         );
+        let line = if self.losses_low {
+            let low = r.latent_low.map_or("", |l| if l { "1" } else { "0" });
+            format!("{line},{low}")
+        } else {
+            line
+        };
         writeln!(self.losses, "{line}")?;
         if let Some((tb, view)) = &mut self.tb {
             let ended: Vec<&str> = self.lockstep.iter().map(String::as_str).collect();

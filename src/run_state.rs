@@ -58,13 +58,15 @@ pub struct Losses {
 }
 
 impl Losses {
-    /// One step's φ_t of every environment ([`latent_health`]) into the window.
-    pub fn step_latents(&mut self, phi: &[Latent]) {
+    /// One step's φ_t of every environment ([`latent_health`]) into the window; returns the
+    /// step's live share.
+    pub fn step_latents(&mut self, phi: &[Latent]) -> f32 {
         let (live, spread, cv) = latent_health(phi);
         self.latent_live += live as f64;
         self.latent_spread += spread as f64;
         self.latent_cv += cv as f64;
         self.window_steps += 1;
+        live
     }
 
     /// One pixel update's L_rec and L_critic (Eq. 5) into the window.

@@ -27,7 +27,7 @@ use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
-use crate::agent::cacla::{Frames, LatentBatch, PixelBatch};
+use crate::agent::cacla::{Frames, LatentBatch, PixelBatch, UpdateStats};
 use crate::agent::learner::{Learner, LearnerBackend};
 use crate::agent::replay::{LatentReplay, LatentTransition, PixelReplay, Sample};
 use crate::config::{TargetUpdates, TimeLimit, TrainConfig};
@@ -121,7 +121,18 @@ pub struct Trainer {
     pub eval_mark: u64,
     /// Where the steps' time went (not checkpointed).
     pub stages: StageTimes,
+    /// Instrumentation (not checkpointed; `None` in every run): see [`PixelObserver`].
+    pub pixel_observer: Option<PixelObserver>,
+    /// φ's live units at the latest step (of 16; `None` under `observation = "state"`), for
+    /// `latent_live_floor`. Not checkpointed: every step sets it before its row is written.
+    pub latent_live_units: Option<usize>,
 }
+
+/// An observer of every Eq. 5 update on pixels, for instrumentation
+/// (`examples/latent_probe.rs`): called with the learner and the minibatch just before the
+/// update (`None`) and just after it (`Some` of its stats). It sees the learner read-only and
+/// draws no RNG of the run, so a run with one trains the same bits as a run without.
+pub type PixelObserver = Box<dyn FnMut(&Learner, &PixelBatch, Option<&UpdateStats>) + Send>;
 
 impl Trainer {
     /// A fresh run: environments, renderer, networks, world model and buffers, all seeded.
@@ -178,6 +189,8 @@ impl Trainer {
             eval_rows: 0,
             eval_mark: 0,
             stages: StageTimes::default(),
+            pixel_observer: None,
+            latent_live_units: None,
             cfg,
         })
     }
@@ -231,6 +244,17 @@ impl Trainer {
         if let Some(e) = episodes {
             cfg.episodes = e;
         }
+        // What the checkpoint does not hold (its format predates them), from the run's
+        // config.toml beside it: `latent_live_floor`, `cacla.latent_lr_scale`,
+        // `cacla.encoder_delay`.
+        if let Some(saved) = path.parent().map(|d| d.join("config.toml")) {
+            if saved.exists() {
+                let text_only = TrainConfig::load(&saved)?;
+                cfg.latent_live_floor = text_only.latent_live_floor;
+                cfg.cacla.latent_lr_scale = text_only.cacla.latent_lr_scale;
+                cfg.cacla.encoder_delay = text_only.cacla.encoder_delay;
+            }
+        }
         cfg.validate()
             .with_context(|| format!("the config saved in {}", path.display()))?;
         st.check(&cfg)
@@ -274,6 +298,8 @@ impl Trainer {
             eval_rows: st.eval_rows,
             eval_mark: st.eval_mark,
             stages: StageTimes::default(),
+            pixel_observer: None,
+            latent_live_units: None,
             cfg,
         })
     }
@@ -330,7 +356,10 @@ impl Trainer {
             Some(_) => self.states.clone(),
             None => self.learner.encode(&self.frames)?,
         };
-        self.losses.step_latents(&phi);
+        let live = self.losses.step_latents(&phi);
+        // `latent_live_floor`: the live units of the encoder's φ (none under `state`).
+        self.latent_live_units = (spec.is_none())
+            .then(|| (live * crate::world_model::LATENT_DIM as f32).round() as usize);
 
         // 2. a_t = clip(Ac(φ_t) + N(0, σ²)), or uniform during the first `random_steps`.
         let actions: Vec<Action> = if self.env_steps < self.cfg.random_steps {
@@ -607,17 +636,24 @@ impl Trainer {
         let a: Vec<[f32; 2]> = s.index.iter().map(|&i| b.action(i)).collect();
         let r: Vec<f32> = s.index.iter().map(|&i| b.reward(i)).collect();
         let t: Vec<bool> = s.index.iter().map(|&i| b.terminal(i)).collect();
+        let batch = PixelBatch {
+            s: Frames::Each(&fs),
+            s_next: Frames::Each(&fn_),
+            a: &a,
+            r: &r,
+            terminal: &t,
+            weight: &s.weight,
+        };
+        if let Some(o) = &mut self.pixel_observer {
+            o(&self.learner, &batch, None);
+        }
         let st = self
             .learner
-            .pixel_update(&PixelBatch {
-                s: Frames::Each(&fs),
-                s_next: Frames::Each(&fn_),
-                a: &a,
-                r: &r,
-                terminal: &t,
-                weight: &s.weight,
-            })
+            .pixel_update(&batch)
             .with_context(|| format!("pixel update after {} env steps", self.env_steps))?;
+        if let Some(o) = &mut self.pixel_observer {
+            o(&self.learner, &batch, Some(&st));
+        }
         for (&i, &d) in s.index.iter().zip(&st.td_error) {
             self.b_pixel.per.update(i, d);
         }
@@ -667,6 +703,9 @@ impl Trainer {
             model_steps: self.losses.model_steps,
             imagined_rejected: self.imagination.rejected(),
             itm_threshold: self.world_model.threshold_sq(),
+            latent_low: self
+                .latent_live_units
+                .map(|n| n < self.cfg.latent_live_floor),
             means: self.losses.take_row(),
         }
     }
@@ -881,6 +920,8 @@ pub fn run(
     let mut next_ckpt = (t.episodes / every + 1) * every;
     let mut recent: Vec<bool> = Vec::new();
     let mut greedy: Option<f64> = None;
+    // Whether the latest row was below `latent_live_floor` (the log says each change).
+    let mut latent_low = false;
     while t.episodes < t.cfg.episodes {
         let rows = t.step()?;
         for r in &rows {
@@ -895,7 +936,31 @@ pub fn run(
         if rows.is_empty() {
             continue;
         }
-        files.losses(&t.losses_row())?;
+        let row = t.losses_row();
+        if let Some(low) = row.latent_low {
+            if low != latent_low {
+                latent_low = low;
+                let n = t.latent_live_units.unwrap_or(0);
+                let floor = t.cfg.latent_live_floor;
+                if low {
+                    eprintln!(
+                        "{}: φ has {n} live units of 16 at env step {} (below `latent_live_floor` \
+                         = {floor}): the encoder is going blind; losses.csv flags the rows \
+                         (`latent_low`)",
+                        out.display(),
+                        t.env_steps
+                    );
+                } else {
+                    eprintln!(
+                        "{}: φ has {n} live units of 16 again at env step {} (`latent_live_floor` \
+                         = {floor})",
+                        out.display(),
+                        t.env_steps
+                    );
+                }
+            }
+        }
+        files.losses(&row)?;
         t.losses_rows += 1;
         let every_eval = t.cfg.eval_every as u64;
         if every_eval > 0 && t.episodes as u64 / every_eval > t.eval_mark / every_eval {

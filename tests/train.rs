@@ -103,10 +103,11 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     assert!(ae_updates > 0 && latent_updates > 0, "{last:?}");
     // Each row holds the means since the previous row: the four losses (empty where that
     // window had no update of the kind), then φ's live share in [0, 1], its spread and its
-    // relative spread, and the ITM's threshold at the row's step.
+    // relative spread, and the ITM's threshold at the row's step; last, `latent_low` (0 or 1).
     let mut with_losses = 0;
     for r in &losses {
-        assert_eq!(r.len(), 15, "{r:?}");
+        assert_eq!(r.len(), 16, "{r:?}");
+        assert!(r[15] == "0" || r[15] == "1", "{r:?}");
         for v in r[2..6].iter().filter(|v| !v.is_empty()) {
             let x: f32 = v.parse().unwrap();
             assert!(x.is_finite() && x >= 0.0, "loss {x}");
@@ -559,4 +560,65 @@ fn a_run_directory_is_never_overwritten_or_shared_by_accident() {
     let e = lagrasp::train::run(cfg, &sc, &dev, &dir, &resumed).unwrap_err();
     assert!(format!("{e:#}").contains("in use by another"), "{e:#}");
     drop(lock);
+}
+
+/// Issue 37: `losses.csv` flags the rows whose φ has fewer live units than
+/// `latent_live_floor` (`latent_low`), and a run whose file has the header from before the
+/// column resumes without it, its rows the same as a run's that never stopped.
+#[test]
+fn latent_low_flags_rows_and_old_headers_resume_without_it() {
+    let base = std::env::temp_dir().join(format!("lagrasp-latent-low-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (a, b) = (base.join("through"), base.join("old-header"));
+    // A floor of 16: a row is flagged as soon as one unit is 0 in every environment.
+    let cfg = TrainConfig {
+        episodes: 12,
+        latent_live_floor: 16,
+        ..small_config(5)
+    };
+    let sc = SceneSpec::default_scene();
+    let dev = ComputeDevice::Cpu;
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &a, &RunOptions::default()).unwrap();
+    let text = std::fs::read_to_string(a.join("losses.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    assert_eq!(header.last(), Some(&"latent_low"));
+    let (live, low) = (
+        header.iter().position(|&h| h == "latent_live").unwrap(),
+        header.len() - 1,
+    );
+    for r in read_csv(&a.join("losses.csv")) {
+        assert_eq!(r.len(), header.len(), "{r:?}");
+        // A window whose steps all had 16 live units has the row's step among them.
+        assert!(r[low] == "0" || r[low] == "1", "{r:?}");
+        let share: f64 = r[live].parse().unwrap();
+        if share == 1.0 {
+            assert_eq!(r[low], "0", "{r:?}");
+        }
+    }
+    // The same run halted at its first checkpoint, its losses.csv rewritten to the old header
+    // (the column dropped), then resumed: the old layout goes on.
+    let halted = RunOptions {
+        halt_after_checkpoint: Some(4),
+        ..Default::default()
+    };
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &b, &halted).unwrap();
+    let p = b.join("losses.csv");
+    let old: String = std::fs::read_to_string(&p)
+        .unwrap()
+        .lines()
+        .map(|l| format!("{}\n", l.rsplit_once(',').unwrap().0))
+        .collect();
+    assert!(old.starts_with(lagrasp::run_dir::LOSSES_HEADER_BEFORE_LOW));
+    std::fs::write(&p, old).unwrap();
+    let resumed = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    lagrasp::train::run(cfg, &sc, &dev, &b, &resumed).unwrap();
+    let text_b = std::fs::read_to_string(&p).unwrap();
+    let want: String = text
+        .lines()
+        .map(|l| format!("{}\n", l.rsplit_once(',').unwrap().0))
+        .collect();
+    assert_eq!(text_b, want);
 }

@@ -52,6 +52,82 @@ pub struct CaclaConfig {
     /// and λ_rec = 0.1 the critic's gradient dominates the encoder and its latent collapses to
     /// one φ for every frame within ten episodes (docs/RESULTS.md).
     pub rec_reduction: RecReduction,
+    /// A factor on the Adam learning rate (`lr_critic`) of φ's dense layer alone (the encoder's
+    /// last: weights and biases); 1 (the default, the paper's single rate) changes nothing.
+    /// Not in the paper. Measured (issue 37, docs/RESULTS.md "why φ dies in the first Eq. 5 updates"): that layer reads
+    /// 4·32·64 = 8192 ReLU features, all ≥ 0, so Adam's early steps (≈ lr·sign(g) per weight)
+    /// move a unit's pre-activation by ≈ lr·Σ h3 ≈ 0.3-0.7 per update, for every frame alike,
+    /// whenever its gradient keeps one sign over the minibatch (the decoder's pull towards a
+    /// smaller φ in the first updates, a ±10 reward's TD error): with `latent_bias_init = 1` φ
+    /// lost 4 to 15 of its 16 units in 12 of 20 seeds within 500 updates. Adam's rate per
+    /// layer scaled with its fan-in is μP's rule (Yang et al. 2022, "Tensor Programs V",
+    /// Table 3). Measured, it is not a fix alone: at 0.1 (bias 1.0) seeds 6 and 8 of 1-8 still
+    /// ended with 10 and 11 live units after 500 updates, and with `latent_bias_init = 3` seed
+    /// 1's conv3 died instead (φ constant); `encoder_delay` is the fix. Run by the CPU
+    /// learner only (`--device gpu` refuses a value other than 1).
+    /// The checkpoint does not hold it (its format is unchanged): a resumed run takes it from
+    /// its `config.toml`.
+    #[serde(with = "text_only_lr_scale")]
+    pub latent_lr_scale: f32,
+    /// Eq. 5 updates in which the encoder f takes no step (the decoder and the critic head
+    /// do), before it trains like the rest; 0 (the default, the paper) trains it from the
+    /// first. Not in the paper. Why (issue 37, docs/RESULTS.md "why φ dies in the first Eq. 5 updates"): a random decoder
+    /// turns any variation of φ into noise on every pixel, so L_rec's first gradients push the
+    /// encoder towards a constant φ, and Adam's ≈ lr-sized steps kill the ReLU layer nearest to
+    /// 0 (φ's units, or with a large `latent_bias_init` conv3's channels); a decoder that has
+    /// first learned to read φ pushes no longer one way. Measured over 20 seeds of the v7 pixel
+    /// config (`examples/latent_probe.rs probe --set cacla.encoder_delay=100`): 100 leaves every
+    /// seed 15-16 live units of 16 after 500 Eq. 5 updates, all varying (0 leaves 12 seeds
+    /// below 12). A pixel preset should set 100. Run by the CPU learner only. Not in the
+    /// checkpoint (its format is unchanged): a resumed run takes it from its `config.toml`.
+    #[serde(with = "text_only_delay")]
+    pub encoder_delay: u32,
+}
+
+/// [`CaclaConfig::encoder_delay`] in text formats only (see [`text_only_lr_scale`]).
+mod text_only_delay {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &u32, s: S) -> Result<S::Ok, S::Error> {
+        if s.is_human_readable() {
+            v.serialize(s)
+        } else {
+            s.serialize_unit()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+        if d.is_human_readable() {
+            u32::deserialize(d)
+        } else {
+            <()>::deserialize(d)?;
+            Ok(0)
+        }
+    }
+}
+
+/// [`CaclaConfig::latent_lr_scale`] in text formats only (`config.toml`): a binary format (the
+/// checkpoint's and `policy.bin`'s bincode) writes nothing and reads 1, so their layout is that
+/// of the configs before the field.
+mod text_only_lr_scale {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f32, s: S) -> Result<S::Ok, S::Error> {
+        if s.is_human_readable() {
+            v.serialize(s)
+        } else {
+            s.serialize_unit()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+        if d.is_human_readable() {
+            f32::deserialize(d)
+        } else {
+            <()>::deserialize(d)?;
+            Ok(1.0)
+        }
+    }
 }
 
 /// The reduction of L_rec over one frame's values (see [`CaclaConfig::rec_reduction`]).
@@ -86,6 +162,8 @@ impl Default for CaclaConfig {
             adam_eps: 1e-5,
             actor_out_init: 3e-3,
             rec_reduction: RecReduction::Sum,
+            latent_lr_scale: 1.0,
+            encoder_delay: 0,
         }
     }
 }

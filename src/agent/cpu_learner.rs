@@ -207,6 +207,12 @@ const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
 
 impl Adam {
+    /// The first moments m, in the parameters' layout (instrumentation: two consecutive m give
+    /// the step's gradient, g = (m_t − β1·m_{t−1}) / (1 − β1)).
+    pub fn first_moments(&self) -> &[f32] {
+        &self.m
+    }
+
     fn new(params: usize, tensors: usize) -> Self {
         Self {
             m: vec![0.0; params],
@@ -1380,6 +1386,11 @@ impl CpuLearner {
         })
     }
 
+    /// The Adam state of (f, g, V) (instrumentation; [`Adam::first_moments`]).
+    pub fn net_adam(&self) -> &Adam {
+        &self.net_adam
+    }
+
     pub fn state(&self) -> CpuLearnerState {
         CpuLearnerState {
             networks: self.nets.clone(),
@@ -1554,13 +1565,33 @@ impl CpuLearner {
                 }
             }
         }
-        self.net_adam.step(
-            &mut self.nets.net,
-            total,
+        // Tensor by tensor, element by element: φ's dense layer at its own rate
+        // (`latent_lr_scale`; at 1 the same bits as one call over all 22).
+        let lr = self.cfg.lr_critic as f32;
+        let lr_phi = lr * self.cfg.latent_lr_scale;
+        let eps = self.cfg.adam_eps;
+        let (net, adam) = (&mut self.nets.net, &mut self.net_adam);
+        let phi = NET_OFF[t::EFW]..NET_OFF[t::EFB + 1];
+        // `encoder_delay`: f steps once the decoder has made that many steps (its count is
+        // the Eq. 5 updates so far; a latent update never steps it).
+        if adam.steps[t::DFW] >= self.cfg.encoder_delay {
+            adam.step(net, total, &NET_OFF, 0..t::EFW, lr, eps);
+            adam.step(
+                net,
+                &total[phi.start..phi.end],
+                &NET_OFF,
+                t::EFW..t::EFB + 1,
+                lr_phi,
+                eps,
+            );
+        }
+        adam.step(
+            net,
+            &total[NET_OFF[t::DFW]..],
             &NET_OFF,
-            0..22,
-            self.cfg.lr_critic as f32,
-            self.cfg.adam_eps,
+            t::DFW..22,
+            lr,
+            eps,
         );
         Ok(UpdateStats::new(td_error, rec_loss, critic_loss, 0.0))
     }
@@ -1916,6 +1947,117 @@ mod tests {
         let want = update(Frames::Packed(s), Frames::Packed(s_next));
         let got = update(Frames::Each(&s_each), Frames::Each(&s_next_each));
         assert!(want == got);
+    }
+
+    /// `latent_lr_scale` scales φ's dense layer's Adam step alone: the other tensors take the
+    /// bits of an unscaled update, and φ's weights and biases a step `scale` times as long (the
+    /// step is linear in lr; to float rounding). At 1 the update is the one of a single Adam
+    /// call over all tensors.
+    #[test]
+    fn latent_lr_scale_scales_the_dense_layers_step_only() {
+        use rand::{Rng, SeedableRng};
+        let n = 8;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let frames: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
+        let (s, s_next) = frames.split_at(n * FRAME_LEN);
+        let (a, r, t_, w) = (
+            vec![[0.3f32, -0.4]; n],
+            (0..n).map(|i| i as f32 - 3.0).collect::<Vec<_>>(),
+            vec![false; n],
+            vec![1.0f32; n],
+        );
+        let update = |scale: f32| {
+            let mut l = learner();
+            l.cfg.latent_lr_scale = scale;
+            let before = l.nets.net.clone();
+            l.pixel_update(&PixelBatch {
+                s: s.into(),
+                s_next: s_next.into(),
+                a: &a,
+                r: &r,
+                terminal: &t_,
+                weight: &w,
+            })
+            .unwrap();
+            (before, l.nets.net)
+        };
+        let (p0, one) = update(1.0);
+        let (_, quarter) = update(0.25);
+        let phi = NET_OFF[t::EFW]..NET_OFF[t::EFB + 1];
+        assert_eq!(one[..phi.start], quarter[..phi.start]);
+        assert_eq!(one[phi.end..], quarter[phi.end..]);
+        let (mut moved, mut worst) = (0, 0.0f32);
+        for k in phi {
+            let (d1, dq) = (one[k] - p0[k], quarter[k] - p0[k]);
+            if d1.abs() > 1e-6 {
+                moved += 1;
+                worst = worst.max((dq / d1 - 0.25).abs());
+            }
+        }
+        assert!(moved > 1000, "{moved} of φ's parameters moved");
+        assert!(worst < 0.02, "step ratio off by {worst}");
+        // Scale 1 is one Adam call over the 22 tensors, as before the field.
+        let mut l = learner();
+        let mut g = vec![0.0f32; NET_OFF[22]];
+        let mut p = l.nets.net.clone();
+        for (i, v) in g.iter_mut().enumerate() {
+            *v = ((i % 7) as f32 - 3.0) * 1e-3;
+        }
+        let mut whole = l.net_adam.clone();
+        whole.step(&mut p, &g, &NET_OFF, 0..22, 1e-3, 1e-5);
+        let lr = 1e-3f32;
+        let (net, adam) = (&mut l.nets.net, &mut l.net_adam);
+        adam.step(net, &g, &NET_OFF, 0..t::EFW, lr, 1e-5);
+        adam.step(
+            net,
+            &g[NET_OFF[t::EFW]..NET_OFF[t::EFB + 1]],
+            &NET_OFF,
+            t::EFW..t::EFB + 1,
+            lr * 1.0,
+            1e-5,
+        );
+        adam.step(net, &g[NET_OFF[t::DFW]..], &NET_OFF, t::DFW..22, lr, 1e-5);
+        assert!(p == *net && whole == *adam);
+    }
+
+    /// `encoder_delay = 2`: the first two Eq. 5 updates leave the encoder f as it was (its Adam
+    /// steps at 0) and train the decoder and the critic head; the third steps f as Adam's first.
+    #[test]
+    fn encoder_delay_holds_the_encoder_for_its_updates() {
+        use rand::{Rng, SeedableRng};
+        let n = 8;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(8);
+        let frames: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
+        let (s, s_next) = frames.split_at(n * FRAME_LEN);
+        let (a, r, t_, w) = (
+            vec![[0.3f32, -0.4]; n],
+            (0..n).map(|i| i as f32 - 3.0).collect::<Vec<_>>(),
+            vec![false; n],
+            vec![1.0f32; n],
+        );
+        let mut l = learner();
+        l.cfg.encoder_delay = 2;
+        let f = 0..NET_OFF[t::DFW];
+        let p0 = l.nets.net.clone();
+        for k in 0..3 {
+            let before = l.nets.net.clone();
+            l.pixel_update(&PixelBatch {
+                s: s.into(),
+                s_next: s_next.into(),
+                a: &a,
+                r: &r,
+                terminal: &t_,
+                weight: &w,
+            })
+            .unwrap();
+            let f_moved = l.nets.net[f.clone()] != before[f.clone()];
+            let rest_moved = l.nets.net[f.end..] != before[f.end..];
+            assert_eq!(f_moved, k == 2, "update {k}");
+            assert!(rest_moved, "update {k}");
+        }
+        assert_eq!(l.net_adam.steps[t::E1W], 1);
+        assert_eq!(l.net_adam.steps[t::DFW], 3);
+        assert_ne!(l.nets.net[f.clone()], p0[f]);
     }
 
     /// Every copy of a kernel that fuses gives the bits of its twins (the conv and dense tests

@@ -53,6 +53,26 @@ impl LearnerState {
     }
 }
 
+/// What only the CPU learner runs: `cacla.latent_lr_scale` other than 1, `cacla.encoder_delay`
+/// other than 0.
+fn cpu_only(cfg: &CaclaConfig, backend: &LearnerBackend) -> Result<()> {
+    if matches!(backend, LearnerBackend::Burn(_)) && cfg.encoder_delay != 0 {
+        bail!(
+            "field `cacla.encoder_delay` = {} is run by the CPU learner only: train with \
+             --device cpu, or leave it at 0",
+            cfg.encoder_delay
+        );
+    }
+    if matches!(backend, LearnerBackend::Burn(_)) && cfg.latent_lr_scale != 1.0 {
+        bail!(
+            "field `cacla.latent_lr_scale` = {} is run by the CPU learner only: train with \
+             --device cpu, or leave it at 1",
+            cfg.latent_lr_scale
+        );
+    }
+    Ok(())
+}
+
 /// The networks, their optimisers and the target critic (see the module doc).
 #[allow(clippy::large_enum_variant)] // one per run, never moved in a loop
 pub enum Learner {
@@ -77,6 +97,7 @@ impl Learner {
 
     /// A learner with the given networks and fresh optimisers (a policy loaded for `eval`).
     pub fn with_networks(cfg: CaclaConfig, backend: &LearnerBackend, n: &Networks) -> Result<Self> {
+        cpu_only(&cfg, backend)?;
         Ok(match backend {
             LearnerBackend::Cpu => Self::Cpu(CpuLearner::new(cfg, n.clone())?),
             LearnerBackend::Burn(d) => Self::Burn(Box::new(BurnLearner::with_networks(cfg, d, n)?)),
@@ -85,6 +106,7 @@ impl Learner {
 
     /// A learner restored from [`Self::state`] on the same kind of backend.
     pub fn from_state(cfg: CaclaConfig, backend: &LearnerBackend, s: LearnerState) -> Result<Self> {
+        cpu_only(&cfg, backend)?;
         Ok(match (backend, s) {
             (LearnerBackend::Cpu, LearnerState::Cpu(s)) => {
                 Self::Cpu(CpuLearner::from_state(cfg, s)?)
