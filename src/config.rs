@@ -152,7 +152,10 @@ pub struct TrainConfig {
     /// below it the run measures a half-blind agent.
     /// It changes no training, so the checkpoint does not hold it (its format is unchanged): a
     /// resumed run takes it from its `config.toml`.
-    #[serde(with = "text_only_live_floor")]
+    #[serde(
+        serialize_with = "text_only::serialize",
+        deserialize_with = "live_floor_or_default"
+    )]
     pub latent_live_floor: usize,
     /// Checkpoint every K finished episodes (and at the end).
     pub checkpoint_every: usize,
@@ -233,13 +236,16 @@ impl Default for TrainConfig {
 /// [`TrainConfig::latent_live_floor`]'s default.
 pub const DEFAULT_LATENT_LIVE_FLOOR: usize = 12;
 
-/// [`TrainConfig::latent_live_floor`] in text formats (the TOML of `config.toml`, JSON) only:
-/// a binary format (bincode, the checkpoint's) writes nothing and reads the default, so the
-/// checkpoint's layout is that of the configs before the field.
-mod text_only_live_floor {
+/// A config field held in text formats only (the TOML of `config.toml`, JSON): a binary format
+/// (the checkpoint's and `policy.bin`'s bincode) writes nothing and reads the field's default,
+/// so their layout is that of the configs before the field (`latent_live_floor`,
+/// `cacla.latent_lr_scale`, `cacla.encoder_delay`; `Trainer::resume` reads them from the run's
+/// `config.toml`). Use `serialize_with = "crate::config::text_only::serialize"` and a
+/// `deserialize_with` that calls [`text_only::deserialize_or`] with the default.
+pub(crate) mod text_only {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-    pub fn serialize<S: Serializer>(v: &usize, s: S) -> Result<S::Ok, S::Error> {
+    pub fn serialize<S: Serializer, T: Serialize>(v: &T, s: S) -> Result<S::Ok, S::Error> {
         if s.is_human_readable() {
             v.serialize(s)
         } else {
@@ -247,14 +253,21 @@ mod text_only_live_floor {
         }
     }
 
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+    pub fn deserialize_or<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
+        d: D,
+        default: T,
+    ) -> Result<T, D::Error> {
         if d.is_human_readable() {
-            usize::deserialize(d)
+            T::deserialize(d)
         } else {
             <()>::deserialize(d)?;
-            Ok(super::DEFAULT_LATENT_LIVE_FLOOR)
+            Ok(default)
         }
     }
+}
+
+fn live_floor_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+    text_only::deserialize_or(d, DEFAULT_LATENT_LIVE_FLOOR)
 }
 
 /// The most environments one run may step (a bound on what the config may ask for; the memory

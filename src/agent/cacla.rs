@@ -67,7 +67,10 @@ pub struct CaclaConfig {
     /// learner only (`--device gpu` refuses a value other than 1).
     /// The checkpoint does not hold it (its format is unchanged): a resumed run takes it from
     /// its `config.toml`.
-    #[serde(with = "text_only_lr_scale")]
+    #[serde(
+        serialize_with = "crate::config::text_only::serialize",
+        deserialize_with = "lr_scale_or_default"
+    )]
     pub latent_lr_scale: f32,
     /// Eq. 5 updates in which the encoder f takes no step (the decoder and the critic head
     /// do), before it trains like the rest; 0 (the default, the paper) trains it from the
@@ -80,54 +83,23 @@ pub struct CaclaConfig {
     /// seed 15-16 live units of 16 after 500 Eq. 5 updates, all varying (0 leaves 12 seeds
     /// below 12). A pixel preset should set 100. Run by the CPU learner only. Not in the
     /// checkpoint (its format is unchanged): a resumed run takes it from its `config.toml`.
-    #[serde(with = "text_only_delay")]
+    #[serde(
+        serialize_with = "crate::config::text_only::serialize",
+        deserialize_with = "delay_or_default"
+    )]
     pub encoder_delay: u32,
 }
 
-/// [`CaclaConfig::encoder_delay`] in text formats only (see [`text_only_lr_scale`]).
-mod text_only_delay {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-
-    pub fn serialize<S: Serializer>(v: &u32, s: S) -> Result<S::Ok, S::Error> {
-        if s.is_human_readable() {
-            v.serialize(s)
-        } else {
-            s.serialize_unit()
-        }
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
-        if d.is_human_readable() {
-            u32::deserialize(d)
-        } else {
-            <()>::deserialize(d)?;
-            Ok(0)
-        }
-    }
+/// `encoder_delay` of a binary format (the checkpoint's), which does not hold it:
+/// [`crate::config::text_only`].
+fn delay_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    crate::config::text_only::deserialize_or(d, 0)
 }
 
-/// [`CaclaConfig::latent_lr_scale`] in text formats only (`config.toml`): a binary format (the
-/// checkpoint's and `policy.bin`'s bincode) writes nothing and reads 1, so their layout is that
-/// of the configs before the field.
-mod text_only_lr_scale {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-
-    pub fn serialize<S: Serializer>(v: &f32, s: S) -> Result<S::Ok, S::Error> {
-        if s.is_human_readable() {
-            v.serialize(s)
-        } else {
-            s.serialize_unit()
-        }
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
-        if d.is_human_readable() {
-            f32::deserialize(d)
-        } else {
-            <()>::deserialize(d)?;
-            Ok(1.0)
-        }
-    }
+/// `latent_lr_scale` of a binary format (the checkpoint's, `policy.bin`'s): 1, the paper's
+/// single rate ([`crate::config::text_only`]).
+fn lr_scale_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+    crate::config::text_only::deserialize_or(d, 1.0)
 }
 
 /// The reduction of L_rec over one frame's values (see [`CaclaConfig::rec_reduction`]).
