@@ -153,7 +153,7 @@ pub struct TrainConfig {
     /// It changes no training, so the checkpoint does not hold it (its format is unchanged): a
     /// resumed run takes it from its `config.toml`.
     #[serde(
-        serialize_with = "text_only::serialize",
+        serialize_with = "crate::text_only::serialize",
         deserialize_with = "live_floor_or_default"
     )]
     pub latent_live_floor: usize,
@@ -236,38 +236,8 @@ impl Default for TrainConfig {
 /// [`TrainConfig::latent_live_floor`]'s default.
 pub const DEFAULT_LATENT_LIVE_FLOOR: usize = 12;
 
-/// A config field held in text formats only (the TOML of `config.toml`, JSON): a binary format
-/// (the checkpoint's and `policy.bin`'s bincode) writes nothing and reads the field's default,
-/// so their layout is that of the configs before the field (`latent_live_floor`,
-/// `cacla.latent_lr_scale`, `cacla.encoder_delay`; `Trainer::resume` reads them from the run's
-/// `config.toml`). Use `serialize_with = "crate::config::text_only::serialize"` and a
-/// `deserialize_with` that calls [`text_only::deserialize_or`] with the default.
-pub(crate) mod text_only {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-
-    pub fn serialize<S: Serializer, T: Serialize>(v: &T, s: S) -> Result<S::Ok, S::Error> {
-        if s.is_human_readable() {
-            v.serialize(s)
-        } else {
-            s.serialize_unit()
-        }
-    }
-
-    pub fn deserialize_or<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
-        d: D,
-        default: T,
-    ) -> Result<T, D::Error> {
-        if d.is_human_readable() {
-            T::deserialize(d)
-        } else {
-            <()>::deserialize(d)?;
-            Ok(default)
-        }
-    }
-}
-
 fn live_floor_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
-    text_only::deserialize_or(d, DEFAULT_LATENT_LIVE_FLOOR)
+    crate::text_only::deserialize_or(d, DEFAULT_LATENT_LIVE_FLOOR)
 }
 
 /// The most environments one run may step (a bound on what the config may ask for; the memory

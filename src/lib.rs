@@ -21,6 +21,7 @@ pub mod run_state;
 pub mod scene;
 pub mod sim;
 pub mod tensorboard;
+pub(crate) mod text_only;
 pub mod train;
 pub mod vector_env;
 pub mod world_model;

@@ -68,7 +68,7 @@ pub struct CaclaConfig {
     /// The checkpoint does not hold it (its format is unchanged): a resumed run takes it from
     /// its `config.toml`.
     #[serde(
-        serialize_with = "crate::config::text_only::serialize",
+        serialize_with = "crate::text_only::serialize",
         deserialize_with = "lr_scale_or_default"
     )]
     pub latent_lr_scale: f32,
@@ -84,22 +84,22 @@ pub struct CaclaConfig {
     /// below 12). A pixel preset should set 100. Run by the CPU learner only. Not in the
     /// checkpoint (its format is unchanged): a resumed run takes it from its `config.toml`.
     #[serde(
-        serialize_with = "crate::config::text_only::serialize",
+        serialize_with = "crate::text_only::serialize",
         deserialize_with = "delay_or_default"
     )]
     pub encoder_delay: u32,
 }
 
 /// `encoder_delay` of a binary format (the checkpoint's), which does not hold it:
-/// [`crate::config::text_only`].
+/// [`crate::text_only`].
 fn delay_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
-    crate::config::text_only::deserialize_or(d, 0)
+    crate::text_only::deserialize_or(d, 0)
 }
 
 /// `latent_lr_scale` of a binary format (the checkpoint's, `policy.bin`'s): 1, the paper's
-/// single rate ([`crate::config::text_only`]).
+/// single rate ([`crate::text_only`]).
 fn lr_scale_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
-    crate::config::text_only::deserialize_or(d, 1.0)
+    crate::text_only::deserialize_or(d, 1.0)
 }
 
 /// The reduction of L_rec over one frame's values (see [`CaclaConfig::rec_reduction`]).
