@@ -513,6 +513,13 @@ pub struct ReproduceSummary {
     pub wall_s: f64,
 }
 
+/// Whether a saved `preset.toml` holds `preset`. Compared as parsed, so a config field added
+/// since the file was written (and read as its default) does not stop a sweep's later shards.
+fn saved_preset_is(text: &str, preset: &Preset) -> Result<bool> {
+    let old: Preset = toml::from_str(text)?;
+    Ok(toml::to_string(&old)? == toml::to_string(preset)?)
+}
+
 /// Runs (or finishes) every run of `preset` under `out`, `opts.jobs` at a time, then writes the
 /// report. The preset and the scene are saved as `out/preset.toml` and `out/scene.toml`; a later
 /// call on the same `out` must name the same preset (its seed counts excepted: see
@@ -559,7 +566,8 @@ pub fn reproduce(
                 let text = std::fs::read_to_string(&saved)
                     .with_context(|| format!("cannot read {}", saved.display()))?;
                 anyhow::ensure!(
-                    text == preset_text,
+                    saved_preset_is(&text, &preset)
+                        .with_context(|| format!("invalid {}", saved.display()))?,
                     "{} was written for other seed counts (--seeds, --fig5-seeds) than this \
                      shard's: every shard of a sweep must be given the same ones",
                     saved.display()
@@ -837,6 +845,27 @@ fn run_one(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_saved_preset_without_a_newer_field_is_the_same_preset() {
+        let preset = Preset::smoke();
+        let text = toml::to_string(&preset).unwrap();
+        assert!(saved_preset_is(&text, &preset).unwrap());
+        // As a preset.toml written before `latent_live_floor` existed reads.
+        let older: String = text
+            .lines()
+            .filter(|l| !l.starts_with("latent_live_floor"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert_ne!(older, text, "the field is in the text");
+        assert!(saved_preset_is(&older, &preset).unwrap());
+        let other = preset
+            .clone()
+            .with_seeds(Some(preset.seeds + 1), None)
+            .unwrap();
+        assert!(!saved_preset_is(&text, &other).unwrap());
+        assert!(saved_preset_is("episodes = \"many\"", &preset).is_err());
+    }
 
     #[test]
     fn k_shards_cover_every_run_exactly_once() {
