@@ -152,6 +152,37 @@ impl AdapterSummary {
     }
 }
 
+/// Mesa's Vulkan device-select layer (`VK_LAYER_MESA_device_select`, an implicit layer of
+/// `mesa-vulkan-drivers`) asks the Wayland and X11 servers which GPU drives the display while
+/// the adapters are enumerated. On a machine without a display session its Wayland probe
+/// (`wl_display_connect`) prints `error: XDG_RUNTIME_DIR is invalid or not set in the
+/// environment.` to stderr, once per enumeration (Debian 12's Mesa 22.3), though nothing is
+/// wrong. Where no display server can be reached (no `DISPLAY`, no `WAYLAND_SOCKET` and no
+/// `XDG_RUNTIME_DIR` directory) the layer has nothing to ask, so it is turned off with its own
+/// switch `NODEVICE_SELECT=1`, unless the user set `NODEVICE_SELECT` or chose a device with
+/// `MESA_VK_DEVICE_SELECT`. The adapter is then chosen by [`rank`] as everywhere else.
+///
+/// Call it before any thread starts (`main` does), since it sets a process environment
+/// variable; returns whether it did.
+pub fn quiet_headless_device_select() -> bool {
+    let off = device_select_needless(|k| std::env::var_os(k));
+    if off {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+    off
+}
+
+/// [`quiet_headless_device_select`]'s rule, on the environment `var` gives.
+fn device_select_needless(var: impl Fn(&str) -> Option<std::ffi::OsString>) -> bool {
+    let set = |k: &str| var(k).filter(|v| !v.is_empty());
+    let runtime_dir = set("XDG_RUNTIME_DIR")
+        .map(std::path::PathBuf::from)
+        .is_some_and(|d| d.is_absolute() && d.is_dir());
+    let headless = set("DISPLAY").is_none() && set("WAYLAND_SOCKET").is_none() && !runtime_dir;
+    let user_chose = set("NODEVICE_SELECT").is_some() || set("MESA_VK_DEVICE_SELECT").is_some();
+    headless && !user_chose
+}
+
 fn instance() -> wgpu::Instance {
     wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
 }
@@ -487,6 +518,38 @@ pub fn requested_features(adapter: wgpu::Features) -> wgpu::Features {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn device_select_is_turned_off_only_where_no_display_can_answer() {
+        let env = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| {
+                pairs
+                    .iter()
+                    .find(|p| p.0 == k)
+                    .map(|p| std::ffi::OsString::from(p.1))
+            }
+        };
+        // A headless server: no display variables, no runtime directory.
+        assert!(device_select_needless(env(&[])));
+        assert!(device_select_needless(env(&[("XDG_RUNTIME_DIR", "")])));
+        assert!(device_select_needless(env(&[(
+            "XDG_RUNTIME_DIR",
+            "/no/such/dir"
+        )])));
+        // A runtime directory (a login session) or a display: the layer has someone to ask.
+        let dir = std::env::temp_dir();
+        let dir: &'static str = Box::leak(dir.to_string_lossy().into_owned().into_boxed_str());
+        let with_dir: &'static [(&str, &str)] = Box::leak(Box::new([("XDG_RUNTIME_DIR", dir)]));
+        assert!(!device_select_needless(env(with_dir)));
+        assert!(!device_select_needless(env(&[("DISPLAY", ":0")])));
+        assert!(!device_select_needless(env(&[("WAYLAND_SOCKET", "3")])));
+        // The user's own choice stands.
+        assert!(!device_select_needless(env(&[("NODEVICE_SELECT", "0")])));
+        assert!(!device_select_needless(env(&[(
+            "MESA_VK_DEVICE_SELECT",
+            "10de:2330"
+        )])));
+    }
 
     #[test]
     fn the_device_asks_for_no_experimental_feature() {

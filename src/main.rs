@@ -337,6 +337,7 @@ enum ScheduleArg {
 }
 
 fn main() -> Result<()> {
+    lagrasp::gpu::quiet_headless_device_select();
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Devices { json } => {
