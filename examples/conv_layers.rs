@@ -17,7 +17,9 @@
 //! alike): the AVX-512 level's route, the AVX2 level's copy, and for the Winograd passes of
 //! fewer than 8 input channels (which the route gives to the AVX2 copy) the AVX-512 copy as
 //! well. It prints µs per call, the fastest round of each, and marks a route that is more than
-//! 3% slower than the fastest copy (`conv.rs`'s "which copy runs where").
+//! 3% slower than the fastest copy (`conv.rs`'s "which copy runs where"). Then the dense
+//! layers' and the sigmoid's kernels the same way (`cpu_learner::copies`: the route, the AVX2
+//! level's copy, and the AVX-512 plain loop where the route takes the AVX2 intrinsics).
 
 use std::time::Instant;
 
@@ -190,6 +192,27 @@ fn copies(seconds: f64) {
             Box::new(|| conv::weight_grad(narrow, &inp, c_in, &g_out, c_out, &mut dw2, &mut db2)),
         ];
         report("weight-grad", &alternated(seconds, rounds, &mut fs));
+    }
+    // The dense layers and the sigmoid (`cpu_learner::copies`), the same way.
+    println!();
+    println!(
+        "kernel             route (avx512 level)   avx2 level   avx512 plain, unrouted   one call"
+    );
+    let kernels = lagrasp::agent::cpu_learner::copies::dense_copies(1).unwrap_or_default();
+    for mut k in kernels {
+        let mut fs: Vec<Box<dyn FnMut()>> = k.copies.drain(..).map(|(_, f)| f).collect();
+        let us = alternated(seconds, rounds, &mut fs);
+        let fastest = us.iter().cloned().fold(f64::INFINITY, f64::min);
+        let slow = if us[0] > 1.03 * fastest {
+            "  <- route slower"
+        } else {
+            ""
+        };
+        let third = us.get(2).map_or("—".to_string(), |u| format!("{u:.1}"));
+        println!(
+            "{:<18} {:>20.1}   {:>10.1}   {third:>22}   {}{slow}",
+            k.kernel, us[0], us[1], k.call
+        );
     }
 }
 

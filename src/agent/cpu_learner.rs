@@ -32,6 +32,8 @@ use super::conv::{self, at, madd, per_level, Kernel, Simd, Store, H, PLANE, W};
 use super::nets::{ACTIONS, HEAD_HIDDEN, LATENT};
 use crate::render::FRAME_LEN;
 
+#[doc(hidden)]
+pub mod copies;
 #[cfg(target_arch = "x86_64")]
 mod dense_avx2;
 
@@ -275,6 +277,7 @@ pub struct CpuLearnerState {
 }
 
 /// The encoder's activations of one sample (padded planes, see [`conv`]).
+#[derive(Clone)]
 struct EncWork {
     x: Vec<f32>,
     h1: Vec<f32>,
@@ -328,6 +331,7 @@ struct Work {
 /// each ∂W element seeing the multiply-adds of a per-sample update in the same order, while the
 /// two 512 KiB ∂W tensors are written once per update instead of read and written once per
 /// sample.
+#[derive(Clone)]
 struct DenseKept {
     phi: [[f32; LATENT]; GROUP],
     g_dec: Vec<f32>,
@@ -612,13 +616,32 @@ fn enc_dense_many_impl<const FMA: bool, const LANES: usize>(
 ) {
     // The AVX-512 copy runs the AVX2 intrinsics too: 4 samples' plain 16-lane chains took 52
     // µs against their 13 (one thread, Zen 4, 2026-12-21).
+    // SAFETY: LANES is 8 or 16 only in the AVX2 and AVX-512 copies, which run where
+    // `Simd::supported` found AVX2 and FMA.
+    unsafe { enc_dense_many_body::<FMA>(LANES >= 8, h3s, fw, fb, phi) }
+}
+
+/// [`enc_dense_many`]'s body: by [`dense_avx2::enc_dense_many`] where `avx2` (on x86_64), else
+/// by the plain loop (`copies` times both).
+///
+/// # Safety
+/// With `avx2`, the CPU must have AVX2 and FMA.
+#[inline(always)]
+unsafe fn enc_dense_many_body<const FMA: bool>(
+    avx2: bool,
+    h3s: &[f32],
+    fw: &[f32],
+    fb: &[f32],
+    phi: &mut [[f32; LATENT]],
+) {
     #[cfg(target_arch = "x86_64")]
-    if LANES >= 8 {
-        // SAFETY: LANES is 8 or 16 only in the AVX2 and AVX-512 copies, which run where
-        // `Simd::supported` found AVX2 and FMA.
+    if avx2 {
+        // SAFETY: the caller's.
         unsafe { dense_avx2::enc_dense_many(h3s, fw, fb, phi) };
         return;
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
     let m = phi.len();
     assert!(m <= GROUP && h3s.len() >= m * BOT * HW);
     let mut acc = [[0.0f32; LATENT]; GROUP];
@@ -709,6 +732,27 @@ fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
     gphi: &mut [[f32; LATENT]],
     lanes: &mut [[[f32; W]; LATENT]],
 ) {
+    // The AVX-512 copy runs the AVX2 intrinsics too (45 µs for 4 samples against the plain
+    // loop's 95 compiled for AVX-512; one thread, Zen 4, 2026-12-21).
+    // SAFETY: as in `enc_dense_many_impl`.
+    unsafe { dec_dense_back_many_body::<FMA>(LANES >= 8, dfw, g_dec, s0, db, gphi, lanes) }
+}
+
+/// [`dec_dense_back_many`]'s body: its lanes by [`dense_avx2::dec_dense_back_lanes`] where
+/// `avx2` (on x86_64), else by [`dec_dense_back_lanes`] (`copies` times both).
+///
+/// # Safety
+/// With `avx2`, the CPU must have AVX2 and FMA.
+#[inline(always)]
+unsafe fn dec_dense_back_many_body<const FMA: bool>(
+    avx2: bool,
+    dfw: &[f32],
+    g_dec: &[f32],
+    s0: usize,
+    db: &mut [f32],
+    gphi: &mut [[f32; LATENT]],
+    lanes: &mut [[[f32; W]; LATENT]],
+) {
     let m = gphi.len();
     assert!(s0 + m <= GROUP && lanes.len() >= m);
     for s in s0..s0 + m {
@@ -719,18 +763,19 @@ fn dec_dense_back_many_impl<const FMA: bool, const LANES: usize>(
             }
         }
     }
-    // The AVX-512 copy runs the AVX2 intrinsics too (45 µs for 4 samples against the plain
-    // loop's 95 compiled for AVX-512; one thread, Zen 4, 2026-12-21).
     #[cfg(target_arch = "x86_64")]
-    let done = if LANES >= 8 {
-        // SAFETY: as in `enc_dense_many_impl`.
+    let done = if avx2 {
+        // SAFETY: the caller's.
         unsafe { dense_avx2::dec_dense_back_lanes(dfw, g_dec, s0, m, lanes) };
         true
     } else {
         false
     };
     #[cfg(not(target_arch = "x86_64"))]
-    let done = false;
+    let done = {
+        let _ = avx2;
+        false
+    };
     if !done {
         dec_dense_back_lanes::<FMA>(dfw, g_dec, s0, m, lanes);
     }
@@ -799,19 +844,39 @@ fn enc_dense_back_many_impl<const FMA: bool, const LANES: usize>(
     db: &mut [f32],
     gh3: &mut [Vec<f32>],
 ) {
+    // The AVX-512 copy runs the AVX2 intrinsics too (38 µs for 4 samples against the plain
+    // loop's 58 compiled for AVX-512; one thread, Zen 4, 2026-12-21).
+    // SAFETY: as in `enc_dense_many_impl`.
+    unsafe { enc_dense_back_many_body::<FMA>(LANES >= 8, enc, eft, gphi, db, gh3) }
+}
+
+/// [`enc_dense_back_many`]'s body: ∂h3 by [`dense_avx2::enc_dense_back_many`] where `avx2` (on
+/// x86_64), else by the plain loop (`copies` times both).
+///
+/// # Safety
+/// With `avx2`, the CPU must have AVX2 and FMA.
+#[inline(always)]
+unsafe fn enc_dense_back_many_body<const FMA: bool>(
+    avx2: bool,
+    enc: &[EncWork],
+    eft: &[f32],
+    gphi: &[[f32; LATENT]],
+    db: &mut [f32],
+    gh3: &mut [Vec<f32>],
+) {
     for gp in gphi {
         for k in 0..LATENT {
             db[k] += gp[k];
         }
     }
-    // The AVX-512 copy runs the AVX2 intrinsics too (38 µs for 4 samples against the plain
-    // loop's 58 compiled for AVX-512; one thread, Zen 4, 2026-12-21).
     #[cfg(target_arch = "x86_64")]
-    if LANES >= 8 {
-        // SAFETY: as in `enc_dense_many_impl`.
+    if avx2 {
+        // SAFETY: the caller's.
         unsafe { dense_avx2::enc_dense_back_many(enc, eft, gphi, gh3) };
         return;
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
     for c in 0..BOT {
         for y in 0..H {
             let i0 = (c * H + y) * W;
