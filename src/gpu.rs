@@ -79,7 +79,7 @@ impl ComputeDevice {
                                 "only software adapters found ({})",
                                 adapters
                                     .iter()
-                                    .map(|a| a.name.as_str())
+                                    .map(|a| format!("{} on {}", a.name, a.backend))
                                     .collect::<Vec<_>>()
                                     .join(", ")
                             )

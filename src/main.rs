@@ -20,7 +20,7 @@ use lagrasp::sim::{threads_or_all, VecEnv};
 #[command(
     name = "lagrasp",
     version,
-    about = "Deep ICAC + LA-Imagination: grasping from pixels"
+    about = "Deep ICAC + LA-Imagination: grasping from pixels (or from the true state)"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -44,7 +44,8 @@ struct Common {
 /// Where the computation runs (`lagrasp devices` lists the adapters).
 #[derive(Args, Clone)]
 struct DeviceArgs {
-    /// `auto` (a hardware GPU if there is one, else the CPU), `cpu`, or `gpu` (required).
+    /// `auto` (a hardware GPU if there is one, else the CPU), `cpu`, or `gpu` (fails without a
+    /// GPU adapter).
     #[arg(long, env = "LAGRASP_DEVICE", default_value = "auto")]
     device: DeviceChoice,
     /// Accept a software adapter (Mesa's llvmpipe) for `--device gpu`; it is slower than the CPU.
@@ -195,7 +196,7 @@ enum Cmd {
         #[arg(long)]
         tensorboard: bool,
     },
-    /// Train Deep ICAC (+ imagination) from pixels: Algorithm 2 over N environments.
+    /// Train Deep ICAC (+ imagination) from pixels or the state: Algorithm 2 over N environments.
     Train {
         /// TOML config (every field optional; paper defaults); the resolved one goes to DIR.
         #[arg(long)]
@@ -421,12 +422,25 @@ fn main() -> Result<()> {
                 let per_shard: Vec<f64> = (0..k)
                     .map(|i| runs.iter().filter(|r| r.shard == i).map(|r| r.est_s).sum())
                     .collect();
+                // The rate is each run's own while others ran beside it, so J at once take
+                // about 1/J of the sum.
+                let at_once = jobs.unwrap_or_else(|| threads_or_all(0)).max(1) as f64;
                 for (i, t) in per_shard.iter().enumerate() {
-                    println!("shard {i}: {:.2} h with one run at a time", t / 3600.0);
+                    println!(
+                        "shard {i}: {:.2} h of runs, about {:.2} h with {at_once} at once (--jobs)",
+                        t / 3600.0,
+                        t / 3600.0 / at_once
+                    );
+                }
+                if k > 1 {
+                    println!(
+                        "the array's wall time is about its longest shard's: {:.2} h",
+                        per_shard.iter().cloned().fold(0.0, f64::max) / 3600.0 / at_once
+                    );
                 }
                 println!(
-                    "the array's wall time is about its longest shard's: {:.2} h",
-                    per_shard.iter().cloned().fold(0.0, f64::max) / 3600.0
+                    "a run stopped before its first checkpoint (every `checkpoint_every` \
+                     episodes) starts over: it shows as new"
                 );
                 return Ok(());
             }
@@ -477,8 +491,8 @@ fn main() -> Result<()> {
                 );
             } else {
                 println!(
-                    "{} runs: {} already finished, {} resumed, {} started; {:.0} s. Wrote {}/table1.md, fig4.png, fig5.png",
-                    s.runs, s.skipped, s.resumed, s.started, s.wall_s, out.display()
+                    "{} runs: {} already finished, {} resumed, {} started; {:.0} s. Wrote into {}: {}",
+                    s.runs, s.skipped, s.resumed, s.started, s.wall_s, out.display(), s.report_files.join(", ")
                 );
             }
         }
@@ -499,9 +513,10 @@ fn main() -> Result<()> {
             let s = lagrasp::report::report(&dirs, &out, &preset.protocol(), held_out)?;
             print!("{}", s.table);
             eprintln!(
-                "{} finished runs; wrote {}/table1.md, fig4.png, fig5.png",
+                "{} finished runs; wrote into {}: {}",
                 s.runs,
-                out.display()
+                out.display(),
+                s.files.join(", ")
             );
         }
         Cmd::Train {

@@ -850,9 +850,15 @@ pub fn report(
         protocol.smoothing
     );
     crate::plot::curves(&out.join("fig5.png"), &title5, y_return, &fig5)?;
+    let mut files = vec!["table1.md", "runs.md", "fig4.png"];
+    if !greedy.is_empty() {
+        files.push(GREEDY_FIGURE);
+    }
+    files.push("fig5.png");
     Ok(ReportSummary {
         runs: runs.len(),
         table,
+        files,
     })
 }
 
@@ -861,6 +867,8 @@ pub fn report(
 pub struct ReportSummary {
     pub runs: usize,
     pub table: String,
+    /// The files written into `out`, by name.
+    pub files: Vec<&'static str>,
 }
 
 #[cfg(test)]

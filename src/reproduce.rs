@@ -31,15 +31,16 @@ use crate::world_model::EMaxUnits;
 pub enum PresetName {
     /// The paper's protocol (§V): 10K episodes of ≤ 50 steps, 5 seeds, the paper's ratios.
     Paper,
-    /// Scaled to this 2-core CPU machine: fewer episodes and encoder updates (see [`Preset::cpu`]).
+    /// Scaled to a 2-core CPU machine: 800 episodes, 3 seeds, fewer encoder updates (from
+    /// pixels; `Preset::cpu` says why each differs).
     Cpu,
-    /// A minute end to end: plumbing, not learning.
+    /// Seconds end to end: plumbing, not learning.
     Smoke,
     /// §V's protocol with a perfect encoder (`observation = "state"`, issue 35): 10K episodes,
     /// the five test seeds of protocol v8 (docs/protocol-v8.md), minutes a run.
     State,
-    /// Protocol v9 (docs/protocol-v9.md): [`PresetName::State`]'s runs and config with
-    /// imagined steps kept within the real states' support (`world_model.imagined_support`).
+    /// Protocol v9 (docs/protocol-v9.md): the `state` preset's runs and config with imagined
+    /// steps kept within the real states' support (`world_model.imagined_support`).
     #[serde(rename = "state-v9")]
     #[value(name = "state-v9")]
     StateV9,
@@ -511,6 +512,8 @@ pub struct ReproduceSummary {
     pub resumed: usize,
     pub started: usize,
     pub wall_s: f64,
+    /// What the report wrote into `out` (none for a shard).
+    pub report_files: Vec<&'static str>,
 }
 
 /// Whether a saved `preset.toml` holds `preset`. Compared as parsed, so a config field added
@@ -636,15 +639,16 @@ pub fn reproduce(
     }
     // A shard leaves the report to one `lagrasp report` after every shard (two shards must not
     // write the same table).
+    let mut s = summary.into_inner().unwrap_or_default();
     if opts.shard.is_none() {
-        crate::report::report(
+        let r = crate::report::report(
             &[out.to_path_buf()],
             out,
             &preset.protocol(),
             preset.held_out_episodes(),
         )?;
+        s.report_files = r.files;
     }
-    let mut s = summary.into_inner().unwrap_or_default();
     s.wall_s = t0.elapsed().as_secs_f64();
     Ok(s)
 }
