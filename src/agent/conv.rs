@@ -33,7 +33,11 @@
 //! | direct forward / input gradient (d1) | plain loop compiled for AVX-512 (64-pixel rows) | plain loop for AVX2 |
 //! | weight gradient | AVX-512 intrinsics (`wgrad_avx512`: 27 sums in registers) | AVX2 intrinsics |
 //! | `enc_dense_many`, both dense backward passes | AVX2 intrinsics (`cpu_learner::dense_avx2`) | AVX2 intrinsics |
-//! | `dec_dense_many`, dense ∂W tiles, sigmoid | plain loop compiled for AVX-512 | plain loop for AVX2 |
+//! | `dec_dense_many` | plain loop compiled for AVX-512 | AVX2 intrinsics |
+//! | `enc_dense`, dense ∂W tiles, sigmoid | plain loop compiled for AVX-512 | plain loop for AVX2 |
+//!
+//! The dense and sigmoid rows were measured on the Zen 4 and again on the Zen 5 with
+//! `cpu_learner::copies` (`conv_layers --copies` times them after the convs).
 //!
 //! The portable level runs its plain loops everywhere (no FMA, its own bits).
 
