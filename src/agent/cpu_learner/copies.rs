@@ -274,3 +274,23 @@ pub fn dense_copies(seed: u64) -> Option<Vec<KernelCopies>> {
     });
     Some(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_copy_runs_on_the_update_s_shapes() {
+        let Some(kernels) = dense_copies(1) else {
+            eprintln!("skipped: this CPU has no AVX-512");
+            return;
+        };
+        assert_eq!(kernels.len(), 8);
+        for k in kernels {
+            assert!(k.copies.len() >= 2, "{}", k.kernel);
+            for (_, mut call) in k.copies {
+                call();
+            }
+        }
+    }
+}
