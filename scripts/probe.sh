@@ -6,7 +6,8 @@
 #   scripts/probe.sh p0-base la 1 [threads]
 #
 # SCENE=FILE picks another scene; EPISODES=K overrides the config's episodes (and raises a
-# stopped run's target on resume).
+# stopped run's target on resume); PROBES=DIR reads DIR/configs/NAME.toml (default
+# docs/probes-state-v8; the pixel probes of issue 37 are in docs/probes-pixels-v9).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 name=$1 variant=$2 seed=$3 threads=${4:-1}
@@ -16,7 +17,7 @@ bin=${LAGRASP:-target/release/lagrasp}
 mkdir -p runs/probes
 cfg=$(mktemp)
 trap 'rm -f "$cfg"' EXIT
-{ cat "docs/probes-state-v8/configs/$name.toml"; } >"$cfg"
+{ cat "${PROBES:-docs/probes-state-v8}/configs/$name.toml"; } >"$cfg"
 # `threads` (the VecEnv's pool) and the seed and variant, prepended so the file's tables stay last.
 body=$(cat "$cfg")
 printf 'seed = %s\nvariant = "%s"\nthreads = %s\n%s\n' "$seed" "$variant" "$threads" "$body" >"$cfg"
