@@ -154,7 +154,7 @@ impl AdapterSummary {
 
 /// Mesa's Vulkan device-select layer (`VK_LAYER_MESA_device_select`, an implicit layer of
 /// `mesa-vulkan-drivers`) asks the Wayland and X11 servers which GPU drives the display while
-/// the adapters are enumerated. On a machine without a desktop (no display server) its Wayland probe
+/// the adapters are enumerated. On a machine without a display server its Wayland probe
 /// (`wl_display_connect`) prints `error: XDG_RUNTIME_DIR is invalid or not set in the
 /// environment.` to stderr, once per enumeration (Debian 12's Mesa 22.3), though nothing is
 /// wrong. Where no display server can be reached (no `DISPLAY`, no `WAYLAND_SOCKET` and no
