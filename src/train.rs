@@ -603,20 +603,15 @@ impl Trainer {
     /// `observation = "state"`'s Eq. 5 update: the critic head alone on a prioritized
     /// minibatch of the real transitions (no encoder, no decoder; `rec_loss` 0).
     fn real_critic_update(&mut self) -> Result<()> {
-        let mut s = Sample::default();
         let beta = self.beta();
-        self.b_real
-            .per
-            .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
-        let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| self.b_real.get(i)).collect();
-        let b = LatentColumns::of(&ts);
-        let st = self
-            .learner
-            .critic_update(&b.batch(&s.weight))
-            .with_context(|| format!("critic update after {} env steps", self.env_steps))?;
-        for (&i, &d) in s.index.iter().zip(&st.td_error) {
-            self.b_real.per.update(i, d);
-        }
+        let st = prioritized_update(
+            &mut self.b_real,
+            &mut self.replay_rng,
+            self.cfg.batch,
+            beta,
+            |b| self.learner.critic_update(b),
+        )
+        .with_context(|| format!("critic update after {} env steps", self.env_steps))?;
         self.update_target_after_update();
         self.losses.pixel_update(st.rec_loss, st.critic_loss);
         Ok(())
@@ -664,20 +659,15 @@ impl Trainer {
 
     /// One latent critic + CACLA actor update on a prioritized minibatch of B_latent.
     fn latent_update(&mut self) -> Result<()> {
-        let mut s = Sample::default();
         let beta = self.beta();
-        self.b_latent
-            .per
-            .sample(self.cfg.batch, beta, &mut self.replay_rng, &mut s);
-        let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| self.b_latent.get(i)).collect();
-        let b = LatentColumns::of(&ts);
-        let st = self
-            .learner
-            .latent_update(&b.batch(&s.weight))
-            .with_context(|| format!("latent update after {} env steps", self.env_steps))?;
-        for (&i, &d) in s.index.iter().zip(&st.td_error) {
-            self.b_latent.per.update(i, d);
-        }
+        let st = prioritized_update(
+            &mut self.b_latent,
+            &mut self.replay_rng,
+            self.cfg.batch,
+            beta,
+            |b| self.learner.latent_update(b),
+        )
+        .with_context(|| format!("latent update after {} env steps", self.env_steps))?;
         self.update_target_after_update();
         self.losses.latent_update(st.critic_loss, st.actor_loss);
         Ok(())
@@ -1031,4 +1021,24 @@ fn summary(t: &Trainer, out: &Path) -> Result<TrainSummary> {
         success_rate: successes as f64 / n.max(1) as f64,
         itm_nodes: t.world_model.nodes(),
     })
+}
+
+/// One update `f` on a prioritized minibatch of `batch` transitions of a latent buffer (B_latent,
+/// or the real transitions of `observation = "state"`), drawn at importance exponent `beta`; the
+/// sampled transitions get their new priorities |δ|.
+fn prioritized_update(
+    buf: &mut LatentReplay,
+    rng: &mut Pcg64,
+    batch: usize,
+    beta: f64,
+    f: impl FnOnce(&LatentBatch) -> Result<UpdateStats>,
+) -> Result<UpdateStats> {
+    let mut s = Sample::default();
+    buf.per.sample(batch, beta, rng, &mut s);
+    let ts: Vec<&LatentTransition> = s.index.iter().map(|&i| buf.get(i)).collect();
+    let st = f(&LatentColumns::of(&ts).batch(&s.weight))?;
+    for (&i, &d) in s.index.iter().zip(&st.td_error) {
+        buf.per.update(i, d);
+    }
+    Ok(st)
 }
