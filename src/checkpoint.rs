@@ -93,10 +93,12 @@ pub trait Checkpoint: Serialize + DeserializeOwned {
     }
 }
 
-/// `path` with `.tmp` appended to its file name (same directory, so the rename is atomic).
+/// `path` with `.<pid>.tmp` appended to its file name (same directory, so the rename is atomic;
+/// the process id, so that two processes writing one file, as two `reproduce` calls on one
+/// folder write its `preset.toml`, do not write into each other's temp file).
 pub fn temp_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
-    name.push(".tmp");
+    name.push(format!(".{}.tmp", std::process::id()));
     path.with_file_name(name)
 }
 

@@ -486,8 +486,13 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string(&s)?);
             } else if let Some(sh) = shard {
                 println!(
-                    "shard {} of {}: {} runs: {} already finished, {} resumed, {} started; {:.0} s. When every shard has finished: lagrasp report {}",
-                    sh.index, sh.count, s.runs, s.skipped, s.resumed, s.started, s.wall_s, out.display()
+                    "shard {} of {}: {} runs: {} already finished, {} resumed, {} started, {} left to another process; {:.0} s. When every shard has finished: lagrasp report {}",
+                    sh.index, sh.count, s.runs, s.skipped, s.resumed, s.started, s.busy, s.wall_s, out.display()
+                );
+            } else if s.busy > 0 {
+                println!(
+                    "{} runs: {} already finished, {} resumed, {} started, {} left to another process; {:.0} s. When it has finished them: lagrasp report {}",
+                    s.runs, s.skipped, s.resumed, s.started, s.busy, s.wall_s, out.display()
                 );
             } else {
                 println!(

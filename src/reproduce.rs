@@ -511,6 +511,8 @@ pub struct ReproduceSummary {
     /// Continued from a checkpoint.
     pub resumed: usize,
     pub started: usize,
+    /// Left to another process that held them (a second `reproduce` on the same folder).
+    pub busy: usize,
     pub wall_s: f64,
     /// What the report wrote into `out` (none for a shard).
     pub report_files: Vec<&'static str>,
@@ -622,6 +624,7 @@ pub fn reproduce(
                                 Outcome::Skipped => s.skipped += 1,
                                 Outcome::Resumed => s.resumed += 1,
                                 Outcome::Started => s.started += 1,
+                                Outcome::Busy => s.busy += 1,
                             }
                         }
                     }
@@ -640,7 +643,8 @@ pub fn reproduce(
     // A shard leaves the report to one `lagrasp report` after every shard (two shards must not
     // write the same table).
     let mut s = summary.into_inner().unwrap_or_default();
-    if opts.shard.is_none() {
+    // Nor does a call that left runs to another process: the table waits for them.
+    if opts.shard.is_none() && s.busy == 0 {
         let r = crate::report::report(
             &[out.to_path_buf()],
             out,
@@ -766,6 +770,8 @@ enum Outcome {
     Skipped,
     Resumed,
     Started,
+    /// Another process held the run's directory.
+    Busy,
 }
 
 /// The animated GIF of a finished run's final mean action: one episode on the first glass
@@ -799,6 +805,22 @@ fn run_one(
     verbose: bool,
     threads: Option<usize>,
 ) -> Result<Outcome> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
+    // Held until done.json is written, so a second `reproduce` on the folder never takes a run
+    // this one is finishing.
+    let _lock = match crate::run_dir::lock_run_dir(dir) {
+        Ok(l) => l,
+        // Another process (a second `reproduce` on the same folder) runs it: left to it.
+        Err(e) if e.downcast_ref::<crate::run_dir::RunDirBusy>().is_some() => {
+            eprintln!(
+                "reproduce: {} is being run by another process; left to it",
+                spec.name()
+            );
+            return Ok(Outcome::Busy);
+        }
+        Err(e) => return Err(e),
+    };
     if dir.join(DONE_FILE).exists() {
         if !dir.join(EPISODE_GIF).exists() {
             write_episode_gif(scene, dir)?;
@@ -821,7 +843,7 @@ fn run_one(
         halt_after_checkpoint: None,
         threads,
     };
-    let summary = crate::train::run(cfg, scene, device, dir, &opts)?;
+    let summary = crate::train::run_locked(cfg, scene, device, dir, &opts)?;
     write_episode_gif(scene, dir)?;
     crate::checkpoint::write_atomic(
         dir.join(DONE_FILE),

@@ -17,7 +17,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 
 use crate::agent::cacla::CaclaConfig;
 use crate::agent::cpu_learner::Networks;
@@ -438,16 +438,37 @@ pub fn lock_run_dir(dir: &Path) -> Result<File> {
         .with_context(|| format!("cannot open the lock file {}", p.display()))?;
     match f.try_lock() {
         Ok(()) => Ok(f),
-        Err(std::fs::TryLockError::WouldBlock) => bail!(
-            "{} is in use by another lagrasp process (it holds {}); wait for it or stop it",
-            dir.display(),
-            p.display()
-        ),
+        Err(std::fs::TryLockError::WouldBlock) => Err(RunDirBusy {
+            dir: dir.to_path_buf(),
+            lock: p,
+        }
+        .into()),
         Err(std::fs::TryLockError::Error(e)) => {
             Err(e).with_context(|| format!("cannot lock {}", p.display()))
         }
     }
 }
+
+/// [`lock_run_dir`]'s error where another process holds the directory (`reproduce` leaves such
+/// a run to it).
+#[derive(Debug)]
+pub struct RunDirBusy {
+    pub dir: std::path::PathBuf,
+    pub lock: std::path::PathBuf,
+}
+
+impl std::fmt::Display for RunDirBusy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} is in use by another lagrasp process (it holds {}); wait for it or stop it",
+            self.dir.display(),
+            self.lock.display()
+        )
+    }
+}
+
+impl std::error::Error for RunDirBusy {}
 
 /// Writes the rows of episodes that ended past a finished call's target (`(episode, line)`) to
 /// `dir`'s [`BEYOND_FILE`] in episode order (temp file + rename), or removes it when there are

@@ -813,11 +813,23 @@ pub fn run(
     out: &Path,
     opts: &RunOptions,
 ) -> Result<TrainSummary> {
-    let ckpt = out.join(CHECKPOINT_FILE);
-    let saved_scene = out.join(SCENE_FILE);
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create the run directory {}", out.display()))?;
     let _lock = lock_run_dir(out)?;
+    run_locked(cfg, scene, device, out, opts)
+}
+
+/// [`run`] in a run directory that exists and whose lock ([`lock_run_dir`]) the caller holds
+/// (`reproduce`, which keeps it until the run's `done.json` is written).
+pub fn run_locked(
+    cfg: TrainConfig,
+    scene: &SceneSpec,
+    device: &ComputeDevice,
+    out: &Path,
+    opts: &RunOptions,
+) -> Result<TrainSummary> {
+    let ckpt = out.join(CHECKPOINT_FILE);
+    let saved_scene = out.join(SCENE_FILE);
     // A run killed before its first checkpoint has nothing to continue from: it starts again.
     let resume = opts.resume && ckpt.exists();
     if opts.resume && !resume {

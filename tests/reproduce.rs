@@ -208,7 +208,8 @@ fn finish(children: Vec<std::process::Child>) -> Vec<(serde_json::Value, String)
 
 /// The smoke preset as 3 shard processes started side by side, into one shared folder (shard 0
 /// by `--shard`, shards 1 and 2 as Slurm array tasks would be told) and into folders of their
-/// own, gives after `report` the same table1.md and runs.md as one process running it whole.
+/// own, gives after `report` the same table1.md and runs.md as one process running it whole; so
+/// do two whole calls side by side on one folder.
 #[test]
 fn three_shards_side_by_side_give_the_same_tables_as_one_process() {
     let base = std::env::temp_dir().join(format!("lagrasp-shards-{}", std::process::id()));
@@ -310,5 +311,27 @@ fn three_shards_side_by_side_give_the_same_tables_as_one_process() {
         plan.contains("la-d1-s2") && plan.contains("shard 2:"),
         "{plan}"
     );
+
+    // Two whole `reproduce` calls side by side on one folder share its runs: a run the other
+    // process holds is left to it, every run is trained once, and the tables are one process's.
+    let two = base.join("two");
+    let pair = finish(vec![
+        spawn_smoke(&two, &[], &[]),
+        spawn_smoke(&two, &[], &[]),
+    ]);
+    let started: u64 = pair.iter().map(|r| r.0["started"].as_u64().unwrap()).sum();
+    assert_eq!(started, 8, "{pair:?}");
+    for (summary, err) in &pair {
+        let busy = summary["busy"].as_u64().unwrap();
+        assert_eq!(err.matches("left to it").count() as u64, busy, "{err}");
+    }
+    lagrasp(&["report", two.to_str().unwrap()]);
+    for f in ["table1.md", "runs.md"] {
+        assert_eq!(
+            std::fs::read_to_string(two.join(f)).unwrap(),
+            std::fs::read_to_string(one.join(f)).unwrap(),
+            "{f}, two processes on one folder"
+        );
+    }
     let _ = std::fs::remove_dir_all(&base);
 }
