@@ -489,9 +489,9 @@ fn main() -> Result<()> {
                     "shard {} of {}: {} runs: {} already finished, {} resumed, {} started, {} left to another process; {:.0} s. When every shard has finished: lagrasp report {}",
                     sh.index, sh.count, s.runs, s.skipped, s.resumed, s.started, s.busy, s.wall_s, out.display()
                 );
-            } else if s.busy > 0 {
+            } else if s.report_files.is_empty() {
                 println!(
-                    "{} runs: {} already finished, {} resumed, {} started, {} left to another process; {:.0} s. When it has finished them: lagrasp report {}",
+                    "{} runs: {} already finished, {} resumed, {} started, {} left to another process; {:.0} s. The last call to finish writes the report (or: lagrasp report {})",
                     s.runs, s.skipped, s.resumed, s.started, s.busy, s.wall_s, out.display()
                 );
             } else {

@@ -514,7 +514,8 @@ pub struct ReproduceSummary {
     /// Left to another process that held them (a second `reproduce` on the same folder).
     pub busy: usize,
     pub wall_s: f64,
-    /// What the report wrote into `out` (none for a shard).
+    /// What the report wrote into `out` (none for a shard, or while another process still runs
+    /// some of the runs).
     pub report_files: Vec<&'static str>,
 }
 
@@ -643,8 +644,13 @@ pub fn reproduce(
     // A shard leaves the report to one `lagrasp report` after every shard (two shards must not
     // write the same table).
     let mut s = summary.into_inner().unwrap_or_default();
-    // Nor does a call that left runs to another process: the table waits for them.
-    if opts.shard.is_none() && s.busy == 0 {
+    // Nor does a call that left runs to another process while they still run: the last call to
+    // finish, which finds every run done, writes it.
+    let all_done = preset
+        .runs()
+        .iter()
+        .all(|r| out.join("runs").join(r.name()).join(DONE_FILE).exists());
+    if opts.shard.is_none() && all_done {
         let r = crate::report::report(
             &[out.to_path_buf()],
             out,

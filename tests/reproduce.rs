@@ -325,7 +325,7 @@ fn three_shards_side_by_side_give_the_same_tables_as_one_process() {
         let busy = summary["busy"].as_u64().unwrap();
         assert_eq!(err.matches("left to it").count() as u64, busy, "{err}");
     }
-    lagrasp(&["report", two.to_str().unwrap()]);
+    // The call that finished last wrote the report.
     for f in ["table1.md", "runs.md"] {
         assert_eq!(
             std::fs::read_to_string(two.join(f)).unwrap(),
