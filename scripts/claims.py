@@ -113,6 +113,25 @@ def main():
               f"{fmt(statistics.mean(ca))} vs {fmt(statistics.mean(cb))}, "
               f"t {fmt(paired_t(ca, cb), 2)} |")
 
+    # The paper's curves are means over seeds: where each group's mean curve first reaches the
+    # goal, and its highest point.
+    print(f"\n## Mean over seeds of the {a.window}-episode moving average\n")
+    print(f"| group | seeds | first episode at ≥ {goal:.2f} | highest (episode) | at episode {a.by} "
+          "| at the end |")
+    print("|---|---|---|---|---|---|")
+    for v, d, name in [("static", d_table, f"static, D_max {d_table}")] + groups:
+        g = by_seed(v, d)
+        if not g:
+            continue
+        n = min(len(rows) for rows in g.values())
+        curves = [moving([float(x["ext_return"]) for x in rows[:n]], a.window) for rows in g.values()]
+        mean = [statistics.mean(c[i] for c in curves) for i in range(n)]
+        first = next((i + 1 for i, x in enumerate(mean) if i + 1 >= a.window and x >= goal), None)
+        top = max(range(a.window - 1, n), key=lambda i: mean[i])
+        at = fmt(mean[a.by - 1], 2) if n >= a.by else "—"
+        print(f"| {name} | {len(g)} | {first if first else 'never'} | {mean[top]:.2f} ({top + 1}) "
+              f"| {at} | {mean[-1]:.2f} |")
+
     # Static below Deep ICAC over half the learning: the seeds' mean moving averages, episode by
     # episode, over the episodes both cover.
     st, no = by_seed("static", d_table), by_seed("none", d_table)
