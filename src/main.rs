@@ -586,15 +586,17 @@ fn main() -> Result<()> {
                 halt_after_checkpoint: None,
                 threads: None,
             };
+            let resumed = opts.resume;
             let s = lagrasp::train::run(cfg, &scene, &dev, &out, &opts)?;
             if json {
                 println!("{}", serde_json::to_string(&s)?);
             } else {
                 println!(
-                    "{} episodes, {} env steps in {:.1} s ({:.2} steps/s): mean return {:.3}, success {:.1}%, {} ITM nodes",
+                    "{} episodes, {} env steps in {:.1} s{} ({:.2} steps/s): mean return {:.3}, success {:.1}%, {} ITM nodes",
                     s.episodes,
                     s.env_steps,
                     s.wall_s,
+                    if resumed { " of training over all its calls" } else { "" },
                     s.env_steps_per_s,
                     s.mean_ext_return,
                     100.0 * s.success_rate,
