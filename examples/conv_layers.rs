@@ -100,6 +100,19 @@ fn alternated(seconds: f64, rounds: usize, fs: &mut [Box<dyn FnMut() + '_>]) -> 
     best
 }
 
+/// The third copy's µs (or a dash), and a mark where the route (`us[0]`) is more than 3% slower
+/// than the fastest copy.
+fn third_and_mark(us: &[f64]) -> (String, &'static str) {
+    let fastest = us.iter().cloned().fold(f64::INFINITY, f64::min);
+    let third = us.get(2).map_or("—".to_string(), |u| format!("{u:.1}"));
+    let slow = if us[0] > 1.03 * fastest {
+        "  <- route slower"
+    } else {
+        ""
+    };
+    (third, slow)
+}
+
 /// `--copies`: each conv kernel by every copy the AVX-512 level could run (module doc).
 fn copies(seconds: f64) {
     if !Simd::Avx512.supported() {
@@ -122,13 +135,7 @@ fn copies(seconds: f64) {
             wt,
         } = operands(c_in, c_out, &mut rng);
         let report = |kernel: &str, us: &[f64]| {
-            let fastest = us.iter().cloned().fold(f64::INFINITY, f64::min);
-            let slow = if us[0] > 1.03 * fastest {
-                "  <- route slower"
-            } else {
-                ""
-            };
-            let third = us.get(2).map_or("—".to_string(), |u| format!("{u:.1}"));
+            let (third, slow) = third_and_mark(us);
             println!(
                 "{name:<6} {kernel:<12} {:>20.1}   {:>10.1}   {third:>21}{slow}",
                 us[0], us[1]
@@ -202,13 +209,7 @@ fn copies(seconds: f64) {
     for mut k in kernels {
         let mut fs: Vec<Box<dyn FnMut()>> = k.copies.drain(..).map(|(_, f)| f).collect();
         let us = alternated(seconds, rounds, &mut fs);
-        let fastest = us.iter().cloned().fold(f64::INFINITY, f64::min);
-        let slow = if us[0] > 1.03 * fastest {
-            "  <- route slower"
-        } else {
-            ""
-        };
-        let third = us.get(2).map_or("—".to_string(), |u| format!("{u:.1}"));
+        let (third, slow) = third_and_mark(&us);
         println!(
             "{:<18} {:>20.1}   {:>10.1}   {third:>22}   {}{slow}",
             k.kernel, us[0], us[1], k.call
