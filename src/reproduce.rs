@@ -811,6 +811,20 @@ fn run_one(
     verbose: bool,
     threads: Option<usize>,
 ) -> Result<Outcome> {
+    let finished = |dir: &Path| -> Result<Option<Outcome>> {
+        if !dir.join(DONE_FILE).exists() {
+            return Ok(None);
+        }
+        if !dir.join(EPISODE_GIF).exists() {
+            write_episode_gif(scene, dir)?;
+        }
+        Ok(Some(Outcome::Skipped))
+    };
+    // A finished run is skipped without its lock (a folder of finished runs, as committed, gets
+    // no lock files).
+    if let Some(o) = finished(dir)? {
+        return Ok(o);
+    }
     std::fs::create_dir_all(dir)
         .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
     // Held until done.json is written, so a second `reproduce` on the folder never takes a run
@@ -827,11 +841,9 @@ fn run_one(
         }
         Err(e) => return Err(e),
     };
-    if dir.join(DONE_FILE).exists() {
-        if !dir.join(EPISODE_GIF).exists() {
-            write_episode_gif(scene, dir)?;
-        }
-        return Ok(Outcome::Skipped);
+    // Another process may have finished it since the check above.
+    if let Some(o) = finished(dir)? {
+        return Ok(o);
     }
     let resume = dir.join(CHECKPOINT_FILE).exists();
     if verbose {
