@@ -64,7 +64,8 @@ def summary(run, n, binary, episodes, scene):
     last = m[-100:]
     ev = [r for r in rows(os.path.join(run, "eval.csv")) if int(r["episodes"]) <= n]
     losses = rows(os.path.join(run, "losses.csv"))
-    live = [int(float(r["latent_live"])) for r in losses if r.get("latent_live") not in (None, "")]
+    # latent_live is the share of φ's 16 units alive.
+    live = [round(16 * float(r["latent_live"])) for r in losses if r.get("latent_live") not in (None, "")]
     pixels = "observation = \"pixels\"" in open(os.path.join(run, "config.toml")).read()
     out = {
         "episodes": len(m),
