@@ -31,7 +31,7 @@ use lagrasp::gpu::ComputeDevice;
 use lagrasp::scene::SceneSpec;
 use lagrasp::train::Trainer;
 
-const LATENT: usize = 16;
+use lagrasp::agent::nets::LATENT;
 
 /// The layers whose gradients are reported: (name, tensor range).
 const LAYERS: [(&str, std::ops::Range<usize>); 7] = [
@@ -74,19 +74,17 @@ fn config(dir: &Path, sets: &[String]) -> Result<TrainConfig> {
 }
 
 /// Units of φ whose range over the frames exceeds 1e-3 (a live unit can still be a constant:
-/// its bias alone, where the conv layers below are dead), and φ's mean per-unit std.
+/// its bias alone, where the conv layers below are dead), and φ's mean per-unit std (`losses.csv`'s
+/// `latent_spread`, [`lagrasp::run_state::latent_health`]).
 fn varying(phi: &[[f32; LATENT]]) -> (usize, f32) {
-    let n = phi.len().max(1) as f32;
-    let mut count = 0;
-    let mut spread = 0.0;
-    for k in 0..LATENT {
-        let lo = phi.iter().map(|p| p[k]).fold(f32::INFINITY, f32::min);
-        let hi = phi.iter().map(|p| p[k]).fold(f32::NEG_INFINITY, f32::max);
-        count += (hi - lo > 1e-3) as usize;
-        let m = phi.iter().map(|p| p[k]).sum::<f32>() / n;
-        spread += (phi.iter().map(|p| (p[k] - m).powi(2)).sum::<f32>() / n).sqrt();
-    }
-    (count, spread / LATENT as f32)
+    let count = (0..LATENT)
+        .filter(|&k| {
+            let lo = phi.iter().map(|p| p[k]).fold(f32::INFINITY, f32::min);
+            let hi = phi.iter().map(|p| p[k]).fold(f32::NEG_INFINITY, f32::max);
+            hi - lo > 1e-3
+        })
+        .count();
+    (count, lagrasp::run_state::latent_health(phi).1)
 }
 
 /// Units of φ that are > 0 for some frame, and the live mask as 16 characters.

@@ -236,6 +236,17 @@ impl Default for TrainConfig {
 /// [`TrainConfig::latent_live_floor`]'s default.
 pub const DEFAULT_LATENT_LIVE_FLOOR: usize = 12;
 
+impl TrainConfig {
+    /// Takes the fields held in text formats only ([`crate::text_only`]) from `text` (a run's
+    /// `config.toml`): a config decoded from a checkpoint has their defaults. The one list of
+    /// those fields.
+    pub fn take_text_only(&mut self, text: &TrainConfig) {
+        self.latent_live_floor = text.latent_live_floor;
+        self.cacla.latent_lr_scale = text.cacla.latent_lr_scale;
+        self.cacla.encoder_delay = text.cacla.encoder_delay;
+    }
+}
+
 fn live_floor_or_default<'de, D: serde::Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
     crate::text_only::deserialize_or(d, DEFAULT_LATENT_LIVE_FLOOR)
 }

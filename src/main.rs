@@ -392,6 +392,7 @@ fn main() -> Result<()> {
             json,
         } => {
             let preset = lagrasp::reproduce::Preset::get(preset).with_seeds(seeds, fig5_seeds)?;
+            let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
             if let Some(k) = plan {
                 let (runs, rate, length, source) = lagrasp::reproduce::plan(&preset, &out, k)?;
                 if json {
@@ -424,7 +425,7 @@ fn main() -> Result<()> {
                     .collect();
                 // The rate is each run's own while others ran beside it, so J at once take
                 // about 1/J of the sum.
-                let at_once = jobs.unwrap_or_else(|| threads_or_all(0)).max(1) as f64;
+                let at_once = jobs.max(1) as f64;
                 for (i, t) in per_shard.iter().enumerate() {
                     println!(
                         "shard {i}: {:.2} h of runs, about {:.2} h with {at_once} at once (--jobs)",
@@ -463,7 +464,6 @@ fn main() -> Result<()> {
                 );
             }
             let dev = device.resolve()?;
-            let jobs = jobs.unwrap_or_else(|| threads_or_all(0));
             let scene = match scene {
                 Some(p) => SceneSpec::load_arg(&p)?,
                 None => SceneSpec::embedded(&preset.scene)?,
@@ -586,7 +586,6 @@ fn main() -> Result<()> {
                 halt_after_checkpoint: None,
                 threads: None,
             };
-            let resumed = opts.resume;
             let s = lagrasp::train::run(cfg, &scene, &dev, &out, &opts)?;
             if json {
                 println!("{}", serde_json::to_string(&s)?);
@@ -596,7 +595,7 @@ fn main() -> Result<()> {
                     s.episodes,
                     s.env_steps,
                     s.wall_s,
-                    if resumed { " of training over all its calls" } else { "" },
+                    if opts.resume { " of training over all its calls" } else { "" },
                     s.env_steps_per_s,
                     s.mean_ext_return,
                     100.0 * s.success_rate,

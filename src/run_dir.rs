@@ -233,6 +233,13 @@ pub struct RunFiles {
     losses_low: bool,
 }
 
+/// The literal of [`LOSSES_HEADER_BEFORE_LOW`], for `concat!` in [`LOSSES_HEADER`].
+macro_rules! losses_header_before_low {
+    () => {
+        "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected"
+    };
+}
+
 /// The header of `losses.csv`: one row per step that ended an episode. The means since the
 /// previous row of the losses and of φ's health, the counts since the run began of pixel and
 /// latent updates, target updates (`target_updates`), local-model steps (`model_steps`) and
@@ -242,10 +249,10 @@ pub struct RunFiles {
 /// where φ had fewer live units than `latent_live_floor` at the row's step, else 0 (empty under
 /// `observation = "state"`); a resumed run whose file has the header before it
 /// ([`LOSSES_HEADER_BEFORE_LOW`]) goes on without the column.
-pub const LOSSES_HEADER: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected,latent_low";
+pub const LOSSES_HEADER: &str = concat!(losses_header_before_low!(), ",latent_low");
 
 /// `losses.csv`'s header before `latent_low` (runs started before 2026-12-24).
-pub const LOSSES_HEADER_BEFORE_LOW: &str = "env_steps,episodes,rec_loss,critic_loss,latent_critic_loss,actor_loss,ae_updates,latent_updates,latent_live,latent_spread,latent_cv,itm_threshold,target_updates,model_steps,imagined_rejected";
+pub const LOSSES_HEADER_BEFORE_LOW: &str = losses_header_before_low!();
 
 /// The header of `eval.csv`: one row per greedy evaluation (`eval_every`), after `episodes`
 /// training episodes and `env_steps` environment steps.
@@ -284,7 +291,8 @@ impl RunFiles {
     /// `metrics_rows` / `losses_rows` / `eval_rows` rows (rows written after the checkpoint are
     /// redone).
     pub fn reopen(dir: &Path, metrics_rows: u64, losses_rows: u64, eval_rows: u64) -> Result<Self> {
-        let keep = |name: &str, rows: u64| -> Result<BufWriter<File>> {
+        // Each file's writer and its header.
+        let keep = |name: &str, rows: u64| -> Result<(BufWriter<File>, String)> {
             let p = dir.join(name);
             let text = std::fs::read_to_string(&p)
                 .with_context(|| format!("cannot read {} to resume", p.display()))?;
@@ -302,19 +310,15 @@ impl RunFiles {
                 .append(true)
                 .open(&p)
                 .with_context(|| format!("cannot reopen {}", p.display()))?;
-            Ok(BufWriter::new(f))
+            Ok((BufWriter::new(f), kept[0].to_string()))
         };
-        let losses_path = dir.join("losses.csv");
-        let losses_low = std::fs::read_to_string(&losses_path)
-            .with_context(|| format!("cannot read {} to resume", losses_path.display()))?
-            .lines()
-            .next()
-            .is_some_and(|h| h.split(',').any(|c| c == "latent_low"));
+        let metrics = keep("metrics.csv", metrics_rows)?.0;
+        let (losses, losses_header) = keep("losses.csv", losses_rows)?;
         Ok(Self {
-            losses_low,
-            metrics: keep("metrics.csv", metrics_rows)?,
-            losses: keep("losses.csv", losses_rows)?,
-            eval: keep("eval.csv", eval_rows)?,
+            losses_low: losses_header.split(',').any(|c| c == "latent_low"),
+            metrics,
+            losses,
+            eval: keep("eval.csv", eval_rows)?.0,
             dir: dir.to_path_buf(),
             tb: None,
             lockstep: Vec::new(),

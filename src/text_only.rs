@@ -2,7 +2,7 @@
 //! (the checkpoint's and `policy.bin`'s bincode) writes nothing and reads the field's default,
 //! so their layout is that of the configs before the field (`latent_live_floor`,
 //! `cacla.latent_lr_scale`, `cacla.encoder_delay`; `Trainer::resume` reads them from the run's
-//! `config.toml`). Use `serialize_with = "crate::text_only::serialize"` and a
+//! `config.toml`, by `TrainConfig::take_text_only`, the list to extend with a new field). Use `serialize_with = "crate::text_only::serialize"` and a
 //! `deserialize_with` that calls [`deserialize_or`] with the default.
 //!
 //! Its own module so that `config` and the modules whose config structs it holds

@@ -245,14 +245,10 @@ impl Trainer {
             cfg.episodes = e;
         }
         // What the checkpoint does not hold (its format predates them), from the run's
-        // config.toml beside it: `latent_live_floor`, `cacla.latent_lr_scale`,
-        // `cacla.encoder_delay`.
+        // config.toml beside it.
         if let Some(saved) = path.parent().map(|d| d.join("config.toml")) {
             if saved.exists() {
-                let text_only = TrainConfig::load(&saved)?;
-                cfg.latent_live_floor = text_only.latent_live_floor;
-                cfg.cacla.latent_lr_scale = text_only.cacla.latent_lr_scale;
-                cfg.cacla.encoder_delay = text_only.cacla.encoder_delay;
+                cfg.take_text_only(&TrainConfig::load(&saved)?);
             }
         }
         cfg.validate()

@@ -1825,6 +1825,42 @@ mod tests {
         .unwrap()
     }
 
+    /// n random frame pairs (s, s′) of `seed`, action (0.3, −0.4), reward i + `r0` for sample
+    /// i, none terminal, weight `w`: the columns of a [`PixelBatch`] ([`Self::batch`]).
+    struct RandomBatch {
+        frames: Vec<u8>,
+        a: Vec<[f32; ACTIONS]>,
+        r: Vec<f32>,
+        t: Vec<bool>,
+        w: Vec<f32>,
+    }
+
+    impl RandomBatch {
+        fn new(seed: u64, n: usize, r0: f32, w: f32) -> Self {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+            Self {
+                frames: (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect(),
+                a: vec![[0.3, -0.4]; n],
+                r: (0..n).map(|i| i as f32 + r0).collect(),
+                t: vec![false; n],
+                w: vec![w; n],
+            }
+        }
+
+        fn batch(&self) -> PixelBatch<'_> {
+            let (s, s_next) = self.frames.split_at(self.r.len() * FRAME_LEN);
+            PixelBatch {
+                s: s.into(),
+                s_next: s_next.into(),
+                a: &self.a,
+                r: &self.r,
+                terminal: &self.t,
+                weight: &self.w,
+            }
+        }
+    }
+
     #[test]
     fn polyak_update_matches_its_formula() {
         let mut l = learner();
@@ -2020,30 +2056,12 @@ mod tests {
     /// call over all tensors.
     #[test]
     fn latent_lr_scale_scales_the_dense_layers_step_only() {
-        use rand::{Rng, SeedableRng};
-        let n = 8;
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        let frames: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
-        let (s, s_next) = frames.split_at(n * FRAME_LEN);
-        let (a, r, t_, w) = (
-            vec![[0.3f32, -0.4]; n],
-            (0..n).map(|i| i as f32 - 3.0).collect::<Vec<_>>(),
-            vec![false; n],
-            vec![1.0f32; n],
-        );
+        let b = RandomBatch::new(7, 8, -3.0, 1.0);
         let update = |scale: f32| {
             let mut l = learner();
             l.cfg.latent_lr_scale = scale;
             let before = l.nets.net.clone();
-            l.pixel_update(&PixelBatch {
-                s: s.into(),
-                s_next: s_next.into(),
-                a: &a,
-                r: &r,
-                terminal: &t_,
-                weight: &w,
-            })
-            .unwrap();
+            l.pixel_update(&b.batch()).unwrap();
             (before, l.nets.net)
         };
         let (p0, one) = update(1.0);
@@ -2089,32 +2107,14 @@ mod tests {
     /// steps at 0) and train the decoder and the critic head; the third steps f as Adam's first.
     #[test]
     fn encoder_delay_holds_the_encoder_for_its_updates() {
-        use rand::{Rng, SeedableRng};
-        let n = 8;
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(8);
-        let frames: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
-        let (s, s_next) = frames.split_at(n * FRAME_LEN);
-        let (a, r, t_, w) = (
-            vec![[0.3f32, -0.4]; n],
-            (0..n).map(|i| i as f32 - 3.0).collect::<Vec<_>>(),
-            vec![false; n],
-            vec![1.0f32; n],
-        );
+        let b = RandomBatch::new(8, 8, -3.0, 1.0);
         let mut l = learner();
         l.cfg.encoder_delay = 2;
         let f = 0..NET_OFF[t::DFW];
         let p0 = l.nets.net.clone();
         for k in 0..3 {
             let before = l.nets.net.clone();
-            l.pixel_update(&PixelBatch {
-                s: s.into(),
-                s_next: s_next.into(),
-                a: &a,
-                r: &r,
-                terminal: &t_,
-                weight: &w,
-            })
-            .unwrap();
+            l.pixel_update(&b.batch()).unwrap();
             let f_moved = l.nets.net[f.clone()] != before[f.clone()];
             let rest_moved = l.nets.net[f.end..] != before[f.end..];
             assert_eq!(f_moved, k == 2, "update {k}");
@@ -2131,36 +2131,17 @@ mod tests {
     /// so) on a CPU without AVX-512.
     #[test]
     fn the_avx512_level_updates_as_the_avx2_level_bit_for_bit() {
-        use rand::{Rng, SeedableRng};
         if !Simd::Avx512.supported() {
             eprintln!("skipped: this CPU has no AVX-512, so there is no AVX-512 level to compare");
             return;
         }
-        let n = 12;
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(6);
-        let frames: Vec<u8> = (0..2 * n * FRAME_LEN).map(|_| rng.random()).collect();
-        let (s, s_next) = frames.split_at(n * FRAME_LEN);
-        let (a, r, t, w) = (
-            vec![[0.3f32, -0.4]; n],
-            (0..n).map(|i| i as f32 - 5.0).collect::<Vec<_>>(),
-            vec![false; n],
-            vec![0.8f32; n],
-        );
+        let b = RandomBatch::new(6, 12, -5.0, 0.8);
         let update = |simd: Simd| {
             let mut l = learner();
             l.simd = simd;
             let mut out = Vec::new();
             for _ in 0..2 {
-                let st = l
-                    .pixel_update(&PixelBatch {
-                        s: s.into(),
-                        s_next: s_next.into(),
-                        a: &a,
-                        r: &r,
-                        terminal: &t,
-                        weight: &w,
-                    })
-                    .unwrap();
+                let st = l.pixel_update(&b.batch()).unwrap();
                 out.extend(st.td_error.iter().map(|x| x.to_bits()));
                 l.update_target();
             }
