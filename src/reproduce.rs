@@ -44,6 +44,11 @@ pub enum PresetName {
     #[serde(rename = "state-v9")]
     #[value(name = "state-v9")]
     StateV9,
+    /// Protocol v9 from pixels (docs/protocol-pixels-v9.md, issue 37): Table I's three variants
+    /// on v8's test seeds, 2,000 episodes each, with the config of the pixel development runs.
+    #[serde(rename = "pixels-v9")]
+    #[value(name = "pixels-v9")]
+    PixelsV9,
 }
 
 impl PresetName {
@@ -55,6 +60,7 @@ impl PresetName {
             Self::Smoke => "smoke",
             Self::State => "state",
             Self::StateV9 => "state-v9",
+            Self::PixelsV9 => "pixels-v9",
         }
     }
 }
@@ -114,6 +120,7 @@ impl Preset {
             PresetName::Smoke => Self::smoke(),
             PresetName::State => Self::state(),
             PresetName::StateV9 => Self::state_v9(),
+            PresetName::PixelsV9 => Self::pixels_v9(),
         }
     }
 
@@ -252,6 +259,22 @@ impl Preset {
         p.name = PresetName::StateV9;
         p.base.world_model.imagined_support = STATE_V9_SUPPORT;
         p
+    }
+
+    /// Protocol v9 from pixels (docs/protocol-pixels-v9.md; issue 37, part 3): Table I's three
+    /// variants at D_max 7 on v8's test seeds 101-105, 2,000 episodes each (the issue's length;
+    /// §V: 10K), no Fig. 5 runs, a 50-episode moving average (§V's 250 over 10K, scaled as the
+    /// `cpu` preset's), and [`pixels_v9_config`], fixed on the development seeds before any test
+    /// run.
+    pub fn pixels_v9() -> Self {
+        Self {
+            name: PresetName::PixelsV9,
+            episodes: 2_000,
+            fig5_d_max: vec![7],
+            smoothing: 50,
+            base: pixels_v9_config(),
+            ..Self::state()
+        }
     }
 
     /// Every run of the protocol: Table I's three variants at `d_max` for every seed, seed by
@@ -405,6 +428,38 @@ pub const STATE_E_MAX: f32 = 0.05;
 /// Protocol v9's `world_model.imagined_support`: an imagined φ̂ that the ITM would give a node
 /// of its own (further than e_max from every node) is outside the real states' support.
 pub const STATE_V9_SUPPORT: f32 = 1.0;
+
+/// The config of protocol v9 from pixels ([`Preset::pixels_v9`]; docs/protocol-pixels-v9.md):
+/// protocol v9's ([`state_config`] with [`STATE_V9_SUPPORT`]) where a frame allows it, which is
+/// the development runs' `docs/probes-pixels-v9/configs/x0-v9.toml` (a test says so):
+/// - `observation = "pixels"` (the default), and the 50-step limit bootstrapped
+///   (`time_limit`): a frame does not show t, so the state's `terminal` reading has nothing to
+///   stand on;
+/// - φ's encoder waits [`PIXELS_ENCODER_DELAY`] Eq. 5 updates for its decoder
+///   (`cacla.encoder_delay`, issue 37 part 1);
+/// - e_max = 6 in units of φ's running per-unit variance (the `cpu` preset's reading of §V's
+///   6.0): the state's absolute 0.05 is in the state's unit range;
+/// - v8's `random_steps`, `intrinsic_centering` and 2,000-transition buffers, and v9's
+///   `imagined_support`.
+pub fn pixels_v9_config() -> TrainConfig {
+    let mut c = TrainConfig {
+        time_limit: crate::config::TimeLimit::Bootstrap,
+        random_steps: 5_000,
+        intrinsic_centering: 1_000,
+        pixel_buffer: 2_000,
+        latent_buffer: 2_000,
+        ..TrainConfig::default()
+    };
+    c.cacla.encoder_delay = PIXELS_ENCODER_DELAY;
+    c.world_model.e_max = 6.0;
+    c.world_model.e_max_units = EMaxUnits::LatentVariance;
+    c.world_model.imagined_support = STATE_V9_SUPPORT;
+    c
+}
+
+/// `cacla.encoder_delay` of the pixel protocol: with it no seed of 20 fell below 12 live units
+/// of φ in the first 500 Eq. 5 updates (`examples/latent_probe`; docs/RESULTS.md, issue 37).
+pub const PIXELS_ENCODER_DELAY: u32 = 100;
 
 /// One training run of a protocol.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -1042,6 +1097,31 @@ mod tests {
         let back: Preset = toml::from_str(&toml::to_string(&v9).unwrap()).unwrap();
         assert_eq!(back, v9);
         assert!(!v9.same_protocol(&v8));
+    }
+
+    /// The pixel protocol's runs are Table I's 15 on the test seeds, and its config is the
+    /// development runs' file, 2,000 episodes and all.
+    #[test]
+    fn the_pixels_v9_preset_runs_the_development_config_on_the_test_seeds() {
+        let p = Preset::pixels_v9();
+        let names: Vec<_> = p.runs().iter().map(|r| r.name()).collect();
+        assert_eq!(names.len(), 15);
+        assert_eq!(names[..3], ["none-d7-s101", "static-d7-s101", "la-d7-s101"]);
+        assert_eq!(names[14], "la-d7-s105");
+        let dev: TrainConfig =
+            toml::from_str(include_str!("../docs/probes-pixels-v9/configs/x0-v9.toml")).unwrap();
+        let run = p.config(&p.runs()[2]);
+        assert_eq!(
+            TrainConfig {
+                seed: dev.seed,
+                variant: dev.variant,
+                ..run
+            },
+            dev
+        );
+        assert_eq!(p.name.name(), "pixels-v9");
+        let back: Preset = toml::from_str(&toml::to_string(&p).unwrap()).unwrap();
+        assert_eq!(back, p);
     }
 
     /// `--fig5-seeds K` keeps Table I's seeds and runs Fig. 5's other D_max values for seeds
