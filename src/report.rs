@@ -82,6 +82,29 @@ pub struct HeldOut {
     /// `None` in files written before it existed (2026-12-21), which are then evaluated again.
     #[serde(default)]
     pub noisy: Option<HeldOutNoisy>,
+    /// The CRC-32 of the `policy.bin` evaluated: a file whose CRC differs from the run's policy
+    /// now (a run resumed past its evaluation) is evaluated again. `None` in files written
+    /// before it existed (2026-12-25), which are trusted where the run has `done.json` (a
+    /// finished `reproduce` run: its policy no longer changes) and evaluated again otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_crc: Option<u32>,
+}
+
+impl HeldOut {
+    /// Whether this saved evaluation stands for the run's policy now: `episodes` episodes of
+    /// [`HELD_OUT_SEED`] with both noise levels and the parked share, of the `policy.bin` whose
+    /// CRC is `policy_crc` (a file without a CRC: where the run is `finished`).
+    fn is_current(&self, episodes: usize, policy_crc: Option<u32>, finished: bool) -> bool {
+        let same_policy = match self.policy_crc {
+            Some(crc) => policy_crc.is_none_or(|now| now == crc),
+            None => finished,
+        };
+        self.seed == HELD_OUT_SEED
+            && self.episodes == episodes
+            && self.parked_rate.is_some()
+            && self.noisy.is_some()
+            && same_policy
+    }
 }
 
 /// A held-out evaluation under exploration noise ([`HeldOut::noisy`]).
@@ -100,25 +123,31 @@ pub const HELD_OUT_NOISE: f32 = 0.35;
 /// An episode is parked when the shoulder stays within this many degrees of its start.
 pub const PARKED_TOL_DEG: f32 = 1.0;
 
-/// The held-out evaluation of the finished run in `dir`: read from its `held_out.json` when
-/// that has `episodes` episodes of [`HELD_OUT_SEED`] (and a parked rate), else run on the CPU
-/// and saved there.
+/// The held-out evaluation of the run in `dir`'s policy: read from its `held_out.json` when
+/// that has `episodes` episodes of [`HELD_OUT_SEED`] (and a parked rate) of the policy now in
+/// `policy.bin` ([`HeldOut::policy_crc`]), else run on the CPU and saved there.
 /// `None` when `episodes` is 0 or the run has no `policy.bin` or `scene.toml`.
 pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
     let file = dir.join(HELD_OUT_FILE);
+    let policy_file = dir.join(crate::run_dir::POLICY_FILE);
+    let scene_file = dir.join(crate::run_dir::SCENE_FILE);
+    let policy_crc = match std::fs::read(&policy_file) {
+        Ok(bytes) => Some(crc32fast::hash(&bytes)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", policy_file.display())),
+    };
     if let Ok(text) = std::fs::read_to_string(&file) {
         let h: HeldOut =
             serde_json::from_str(&text).with_context(|| format!("invalid {}", file.display()))?;
-        if h.seed == HELD_OUT_SEED
-            && h.episodes == episodes
-            && h.parked_rate.is_some()
-            && h.noisy.is_some()
-        {
+        let finished = dir.join(crate::run_dir::DONE_FILE).exists();
+        if h.is_current(episodes, policy_crc, finished) {
             return Ok(Some(h));
         }
     }
-    let scene_file = dir.join(crate::run_dir::SCENE_FILE);
-    if episodes == 0 || !dir.join(crate::run_dir::POLICY_FILE).exists() || !scene_file.exists() {
+    let Some(policy_crc) = policy_crc else {
+        return Ok(None);
+    };
+    if episodes == 0 || !scene_file.exists() {
         return Ok(None);
     }
     let scene = crate::scene::SceneSpec::load(&scene_file)?;
@@ -159,6 +188,7 @@ pub fn held_out(dir: &Path, episodes: usize) -> Result<Option<HeldOut>> {
             mean_return: noisy.mean_return,
             parked_rate: noisy_parked,
         }),
+        policy_crc: Some(policy_crc),
     };
     crate::checkpoint::write_atomic(&file, serde_json::to_string_pretty(&h)?.as_bytes())?;
     Ok(Some(h))
@@ -875,6 +905,42 @@ pub struct ReportSummary {
 mod tests {
     use super::*;
 
+    /// A saved held-out evaluation stands only for the policy it evaluated: a run resumed past
+    /// it (another `policy.bin`) is evaluated again, and a file from before the CRC only where
+    /// the run is finished.
+    #[test]
+    fn a_held_out_file_stands_for_its_own_policy_only() {
+        let h = |policy_crc| HeldOut {
+            seed: HELD_OUT_SEED,
+            episodes: 200,
+            success_rate: 0.5,
+            topple_rate: 0.1,
+            mean_return: 1.0,
+            parked_rate: Some(0.0),
+            noisy: Some(HeldOutNoisy {
+                sigma: HELD_OUT_NOISE,
+                success_rate: 0.3,
+                topple_rate: 0.2,
+                mean_return: 1.0,
+                parked_rate: 0.0,
+            }),
+            policy_crc,
+        };
+        assert!(h(Some(7)).is_current(200, Some(7), false));
+        assert!(!h(Some(7)).is_current(200, Some(8), true));
+        assert!(!h(Some(7)).is_current(100, Some(7), true));
+        assert!(h(None).is_current(200, Some(8), true));
+        assert!(!h(None).is_current(200, Some(8), false));
+        let no_noise = HeldOut {
+            noisy: None,
+            ..h(Some(7))
+        };
+        assert!(!no_noise.is_current(200, Some(7), true));
+        let text = serde_json::to_string(&h(Some(7))).unwrap();
+        assert_eq!(serde_json::from_str::<HeldOut>(&text).unwrap(), h(Some(7)));
+    }
+
+
     #[test]
     fn paired_and_welch_t_by_hand() {
         // Differences 1, 2, 2: mean 5/3, sd 1/√3, t = (5/3) / (1/3) = 5.
@@ -951,6 +1017,7 @@ mod tests {
                     mean_return: 1.0,
                     parked_rate: 0.1,
                 }),
+                policy_crc: None,
             }),
         };
         // `run` in `dir`, with every episode's rollout counts set to `rollouts`.
