@@ -356,7 +356,8 @@ fn imagination_waits_for_imagination_starts() {
 
 /// Raising the target of a finished run (`--resume DIR --episodes N`) logs the episodes that
 /// ended past the first target, in its last lockstep, from `beyond.csv`: every episode index
-/// appears once, and those rows are the ones the first call ended.
+/// appears once, and those rows are the ones the first call ended. Its config.toml then says
+/// the new target, with β's horizon the first call's.
 #[test]
 fn raising_a_finished_runs_target_loses_no_episode() {
     let dir = std::env::temp_dir().join(format!("lagrasp-raise-{}", std::process::id()));
@@ -400,6 +401,8 @@ fn raising_a_finished_runs_target_loses_no_episode() {
     let mut episodes: Vec<usize> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
     episodes.sort();
     assert_eq!(episodes, (0..14).collect::<Vec<_>>());
+    let saved = TrainConfig::load(&dir.join("config.toml")).unwrap();
+    assert_eq!((saved.episodes, saved.beta_anneal_episodes), (14, 7));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
