@@ -41,8 +41,9 @@ METHODS = [
     ("rgb", "LA, D_max 7 (pixels, x0-v9)", "docs/probes-pixels-v9/runs/x0-v9-la-s{s}", [1, 2, 3]),
     ("rgb", "Deep ICAC (pixels v9)", "docs/reproduce-pixels-v9/runs/none-d7-s{s}", [101, 102, 103]),
     ("rgb", "LA, D_max 7 (pixels v9)", "docs/reproduce-pixels-v9/runs/la-d7-s{s}", [101, 102, 103]),
-    ("rgb", "SAC (SB3)", "docs/baselines/runs/sac-rgb-s{s}", [1, 2, 3]),
-    ("rgb", "PPO (SB3)", "docs/baselines/runs/ppo-rgb-s{s}", [1, 2, 3]),
+    ("rgb", "SAC (SB3)", "docs/baselines/runs/sac-rgb-50k-s{s}", [1, 2, 3]),
+    ("rgb", "PPO (SB3)", "docs/baselines/runs/ppo-rgb-50k-s{s}", [1, 2, 3]),
+    ("rgb", "PPO (SB3), first budget", "docs/baselines/runs/ppo-rgb-s{s}", [1, 2, 3]),
 ]
 
 
