@@ -940,7 +940,6 @@ mod tests {
         assert_eq!(serde_json::from_str::<HeldOut>(&text).unwrap(), h(Some(7)));
     }
 
-
     #[test]
     fn paired_and_welch_t_by_hand() {
         // Differences 1, 2, 2: mean 5/3, sd 1/√3, t = (5/3) / (1/3) = 5.
