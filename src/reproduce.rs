@@ -922,6 +922,9 @@ fn run_one(
         dir.join(DONE_FILE),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
+    // Its lock file goes while it is still held, so a finished run keeps none: a process that
+    // opened it before finds it held and leaves the run, one after finds done.json first.
+    crate::checkpoint::remove_if_exists(dir.join(crate::run_dir::LOCK_FILE))?;
     if verbose {
         let greedy = summary.greedy_success_rate.map_or(String::new(), |g| {
             format!(", mean action {:.0}% success", 100.0 * g)

@@ -87,6 +87,12 @@ fn reproduce_smoke_writes_table_and_figures_and_report_rebuilds_them() {
         let h: serde_json::Value = serde_json::from_str(&h).unwrap();
         assert_eq!(h["episodes"], 4, "{h}");
         assert_eq!(h["seed"], lagrasp::report::HELD_OUT_SEED, "{h}");
+        // A finished run keeps no lock file.
+        assert!(!dir
+            .join("runs")
+            .join(run)
+            .join(lagrasp::run_dir::LOCK_FILE)
+            .exists());
         // The GIF of its final mean action: 64x32 frames at 4x inside a 3-pixel border, one
         // per step and the first observation.
         let gif = dir
