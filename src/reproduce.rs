@@ -440,20 +440,18 @@ pub const STATE_V9_SUPPORT: f32 = 1.0;
 /// - e_max = 6 in units of φ's running per-unit variance (the `cpu` preset's reading of §V's
 ///   6.0): the state's absolute 0.05 is in the state's unit range;
 /// - v8's `random_steps`, `intrinsic_centering` and 2,000-transition buffers, and v9's
-///   `imagined_support`.
+///   `imagined_support`, as [`Preset::state_v9`]'s config, from which this one is made.
 pub fn pixels_v9_config() -> TrainConfig {
+    let paper = TrainConfig::default();
     let mut c = TrainConfig {
+        observation: paper.observation,
+        state_time: paper.state_time,
         time_limit: crate::config::TimeLimit::Bootstrap,
-        random_steps: 5_000,
-        intrinsic_centering: 1_000,
-        pixel_buffer: 2_000,
-        latent_buffer: 2_000,
-        ..TrainConfig::default()
+        ..Preset::state_v9().base
     };
     c.cacla.encoder_delay = PIXELS_ENCODER_DELAY;
-    c.world_model.e_max = 6.0;
+    c.world_model.e_max = paper.world_model.e_max;
     c.world_model.e_max_units = EMaxUnits::LatentVariance;
-    c.world_model.imagined_support = STATE_V9_SUPPORT;
     c
 }
 

@@ -258,13 +258,19 @@ pub const LOSSES_HEADER_BEFORE_LOW: &str = losses_header_before_low!();
 /// training episodes and `env_steps` environment steps.
 pub const EVAL_HEADER: &str = "episodes,env_steps,success_rate,topple_rate,mean_return,mean_steps";
 
+/// Writes the run's `config.toml` (what the run is: at its start, and again on a resume that
+/// changes it).
+pub fn write_config(dir: &Path, cfg: &TrainConfig) -> Result<()> {
+    crate::checkpoint::write_atomic(dir.join("config.toml"), cfg.to_toml()?.as_bytes())
+}
+
 impl RunFiles {
     /// Creates `dir` and writes `config.toml`, and the headers of `metrics.csv`, `losses.csv`
     /// and `eval.csv`.
     pub fn create(dir: &Path, cfg: &TrainConfig) -> Result<Self> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create the run directory {}", dir.display()))?;
-        crate::checkpoint::write_atomic(dir.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+        write_config(dir, cfg)?;
         let open = |name: &str, header: &str| -> Result<BufWriter<File>> {
             let p = dir.join(name);
             let mut f = BufWriter::new(

@@ -858,7 +858,7 @@ pub fn run_locked(
         let files = RunFiles::reopen(out, t.metrics_rows, t.losses_rows, t.eval_rows)?;
         // config.toml says what the run is now: a resume may raise `episodes` or change
         // `threads` (β's horizon, `beta_anneal_episodes`, stays the first call's).
-        crate::checkpoint::write_atomic(out.join("config.toml"), t.cfg.to_toml()?.as_bytes())?;
+        crate::run_dir::write_config(out, &t.cfg)?;
         (t, files)
     } else {
         // The trainer first (the config's checks and memory), then the files. The old run's
