@@ -36,6 +36,9 @@ pub struct Inspection {
     pub latent_cv: f32,
     pub value_mean: f32,
     pub value_std: f32,
+    /// The share of the critic head's 20 hidden units that are > 0 for some of the states
+    /// ([`Learner::critic_live`]; 0: V is one constant on them).
+    pub critic_live: f32,
     /// The actor's mean action Ac(φ): its mean and std over the frames, per action dimension.
     pub action_mean: [f32; 2],
     pub action_std: [f32; 2],
@@ -85,6 +88,7 @@ pub fn inspect(
     let phi = &phi;
     let (latent_live, latent_spread, latent_cv) = latent_health(phi);
     let (value_mean, value_std) = mean_std(&cpu.value(phi));
+    let critic_live = cpu.critic_live(phi) as f32 / crate::agent::nets::HEAD_HIDDEN as f32;
     let acts = cpu.act_mean(phi);
     let dims: [(f32, f32); 2] =
         std::array::from_fn(|k| mean_std(&acts.iter().map(|a| a[k]).collect::<Vec<_>>()));
@@ -96,6 +100,7 @@ pub fn inspect(
         latent_cv,
         value_mean,
         value_std,
+        critic_live,
         action_mean: dims.map(|d| d.0),
         action_std: dims.map(|d| d.1),
     })

@@ -125,7 +125,8 @@ enum Cmd {
     Inspect {
         #[command(flatten)]
         common: Common,
-        /// The run folder (its policy.bin; measured on the CPU twin of its networks).
+        /// The run folder (its policy.bin; measured on the CPU twin of its networks, on its
+        /// scene.toml unless --scene names another).
         #[arg(long)]
         run: PathBuf,
         /// Environments rendered at each step.
@@ -675,7 +676,10 @@ fn main() -> Result<()> {
             steps,
             json,
         } => {
-            let scene = SceneSpec::load_or_default(common.scene.as_deref())?;
+            // The run's own scene (its DIR/scene.toml) unless --scene names another: frames of
+            // another scene are not the states its networks learnt on.
+            let saved = Some(run.join(lagrasp::run_dir::SCENE_FILE)).filter(|p| p.exists());
+            let scene = SceneSpec::load_or_default(common.scene.as_deref().or(saved.as_deref()))?;
             let learner = lagrasp::run_dir::load_policy(&run, &ComputeDevice::Cpu)?;
             let state = lagrasp::config::TrainConfig::state_spec_of_run(&run)?;
             let i = lagrasp::inspect::inspect(&learner, &scene, envs, steps, common.seed, state)?;
@@ -693,13 +697,15 @@ fn main() -> Result<()> {
                 };
                 println!(
                     "{} frames: {convs}, φ {:.0}% of units; \
-                     φ spread {:.3e} (relative {:.3e}); V {:.3} ± {:.3e}; Ac [{:.3} ± {:.3e}, {:.3} ± {:.3e}]",
+                     φ spread {:.3e} (relative {:.3e}); V {:.3} ± {:.3e}, {:.0}% of the critic's hidden units live; \
+                     Ac [{:.3} ± {:.3e}, {:.3} ± {:.3e}]",
                     i.frames,
                     100.0 * i.latent_live,
                     i.latent_spread,
                     i.latent_cv,
                     i.value_mean,
                     i.value_std,
+                    100.0 * i.critic_live,
                     i.action_mean[0],
                     i.action_std[0],
                     i.action_mean[1],

@@ -215,6 +215,10 @@ pub struct LossesRow {
     /// φ had fewer live units than `latent_live_floor` at the row's step (`None` under
     /// `observation = "state"`: an empty field).
     pub latent_low: Option<bool>,
+    /// The share of the critic head's 20 hidden units that are > 0 for some environment's φ_t
+    /// at the row's step, after its updates (`Trainer::critic_live_units`; 0: V is one constant
+    /// where the agent is). `None` leaves the field empty.
+    pub critic_live: Option<f32>,
 }
 
 /// CSV writers of a run directory, and its TensorBoard event file ([`crate::tensorboard`]): a
@@ -228,9 +232,10 @@ pub struct RunFiles {
     /// The `metrics.csv` lines of the lockstep being logged (its events go out with its
     /// `losses.csv` line).
     lockstep: Vec<String>,
-    /// Whether `losses.csv` has the `latent_low` column (a run resumed from a file written
-    /// before it goes on without).
-    losses_low: bool,
+    /// How many of [`LOSSES_HEADER`]'s columns `losses.csv` has: all, or fewer where a run was
+    /// resumed from a file written before the last ones ([`LOSSES_HEADER_BEFORE_LOW`],
+    /// [`LOSSES_HEADER_BEFORE_CRITIC_LIVE`]), which goes on without them.
+    losses_columns: usize,
 }
 
 /// The literal of [`LOSSES_HEADER_BEFORE_LOW`], for `concat!` in [`LOSSES_HEADER`].
@@ -248,8 +253,15 @@ macro_rules! losses_header_before_low {
 /// 2026-12-15 (c235367); readers take columns by name. `latent_low` (2026-12-24, issue 37): 1
 /// where φ had fewer live units than `latent_live_floor` at the row's step, else 0 (empty under
 /// `observation = "state"`); a resumed run whose file has the header before it
-/// ([`LOSSES_HEADER_BEFORE_LOW`]) goes on without the column.
-pub const LOSSES_HEADER: &str = concat!(losses_header_before_low!(), ",latent_low");
+/// ([`LOSSES_HEADER_BEFORE_LOW`]) goes on without the column. `critic_live` (2026-12-25, issue
+/// 37): the share of the critic head's 20 hidden units that are > 0 for some environment's φ_t
+/// at the row's step ([`LossesRow::critic_live`]); a file with the header before it
+/// ([`LOSSES_HEADER_BEFORE_CRITIC_LIVE`]) goes on without it.
+pub const LOSSES_HEADER: &str = concat!(losses_header_before_low!(), ",latent_low,critic_live");
+
+/// `losses.csv`'s header before `critic_live` (runs started before 2026-12-25).
+pub const LOSSES_HEADER_BEFORE_CRITIC_LIVE: &str =
+    concat!(losses_header_before_low!(), ",latent_low");
 
 /// `losses.csv`'s header before `latent_low` (runs started before 2026-12-24).
 pub const LOSSES_HEADER_BEFORE_LOW: &str = losses_header_before_low!();
@@ -286,7 +298,7 @@ impl RunFiles {
             dir: dir.to_path_buf(),
             tb: None,
             lockstep: Vec::new(),
-            losses_low: true,
+            losses_columns: LOSSES_HEADER.split(',').count(),
         };
         // The headers are in the files from the start (a run read before its first episode).
         files.flush()?;
@@ -318,10 +330,24 @@ impl RunFiles {
                 .with_context(|| format!("cannot reopen {}", p.display()))?;
             Ok((BufWriter::new(f), kept[0].to_string()))
         };
+        // `losses.csv`'s layout, before any file is touched: today's or an older one, which is
+        // a start of today's (columns are only ever added at the end).
+        let p = dir.join("losses.csv");
+        let text = std::fs::read_to_string(&p)
+            .with_context(|| format!("cannot read {} to resume", p.display()))?;
+        let header = text.lines().next().unwrap_or("");
+        let losses_columns = header.split(',').count();
+        let today: Vec<&str> = LOSSES_HEADER.split(',').collect();
+        anyhow::ensure!(
+            losses_columns <= today.len() && header == today[..losses_columns].join(","),
+            "{}: its header `{header}` is not a layout this version writes (`{LOSSES_HEADER}` \
+             or a start of it); resume the run with the version that began it",
+            p.display()
+        );
         let metrics = keep("metrics.csv", metrics_rows)?.0;
-        let (losses, losses_header) = keep("losses.csv", losses_rows)?;
+        let (losses, _) = keep("losses.csv", losses_rows)?;
         Ok(Self {
-            losses_low: losses_header.split(',').any(|c| c == "latent_low"),
+            losses_columns,
             metrics,
             losses,
             eval: keep("eval.csv", eval_rows)?.0,
@@ -360,8 +386,10 @@ impl RunFiles {
     /// One `losses.csv` row.
     pub fn losses(&mut self, r: &LossesRow) -> Result<()> {
         let [rec, critic, latent_critic, actor, live, spread, cv] = &r.means;
+        let low = r.latent_low.map_or("", |l| if l { "1" } else { "0" });
+        let critic_live = r.critic_live.map_or(String::new(), |c| c.to_string());
         let line = format!(
-            "{},{},{rec},{critic},{latent_critic},{actor},{},{},{live},{spread},{cv},{},{},{},{}",
+            "{},{},{rec},{critic},{latent_critic},{actor},{},{},{live},{spread},{cv},{},{},{},{},{low},{critic_live}",
             r.env_steps,
             r.episodes,
             r.ae_updates,
@@ -371,11 +399,10 @@ impl RunFiles {
             r.model_steps,
             r.imagined_rejected
         );
-        let line = if self.losses_low {
-            let low = r.latent_low.map_or("", |l| if l { "1" } else { "0" });
-            format!("{line},{low}")
-        } else {
-            line
+        // A file of an older layout gets its own columns, the first of today's.
+        let line: String = match self.losses_columns {
+            n if n == LOSSES_HEADER.split(',').count() => line,
+            n => line.split(',').take(n).collect::<Vec<_>>().join(","),
         };
         writeln!(self.losses, "{line}")?;
         if let Some((tb, view)) = &mut self.tb {

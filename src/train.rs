@@ -126,6 +126,10 @@ pub struct Trainer {
     /// φ's live units at the latest step (of 16; `None` under `observation = "state"`), for
     /// `latent_live_floor`. Not checkpointed: every step sets it before its row is written.
     pub latent_live_units: Option<usize>,
+    /// The critic head's live hidden units (of 20, [`Learner::critic_live`]) on the φ_t of the
+    /// latest step, after its updates, where it ended an episode (`None` at other steps), for
+    /// `losses.csv`'s `critic_live`. Not checkpointed, like `latent_live_units`.
+    pub critic_live_units: Option<usize>,
 }
 
 /// An observer of every Eq. 5 update on pixels, for instrumentation
@@ -191,6 +195,7 @@ impl Trainer {
             stages: StageTimes::default(),
             pixel_observer: None,
             latent_live_units: None,
+            critic_live_units: None,
             cfg,
         })
     }
@@ -296,6 +301,7 @@ impl Trainer {
             stages: StageTimes::default(),
             pixel_observer: None,
             latent_live_units: None,
+            critic_live_units: None,
             cfg,
         })
     }
@@ -564,6 +570,12 @@ impl Trainer {
             }
             self.losses.target_updates += n as u64;
         }
+        // Where the critic head is dead: `losses.csv`'s `critic_live`, at the steps that write
+        // a row (those that end an episode).
+        self.critic_live_units = match outs.iter().any(|o| o.done) {
+            true => Some(self.learner.critic_live(&phi)?),
+            false => None,
+        };
         lap(&mut self.stages.learner);
         self.env_steps += n as u64;
 
@@ -692,6 +704,9 @@ impl Trainer {
             latent_low: self
                 .latent_live_units
                 .map(|n| n < self.cfg.latent_live_floor),
+            critic_live: self
+                .critic_live_units
+                .map(|n| n as f32 / crate::agent::nets::HEAD_HIDDEN as f32),
             means: self.losses.take_row(),
         }
     }

@@ -566,13 +566,15 @@ fn a_run_directory_is_never_overwritten_or_shared_by_accident() {
 }
 
 /// Issue 37: `losses.csv` flags the rows whose φ has fewer live units than
-/// `latent_live_floor` (`latent_low`), and a run whose file has the header from before the
-/// column resumes without it, its rows the same as a run's that never stopped.
+/// `latent_live_floor` (`latent_low`) and gives the critic head's live hidden units
+/// (`critic_live`); a run whose file has a header from before either column resumes without
+/// it, its rows the same as a run's that never stopped.
 #[test]
 fn latent_low_flags_rows_and_old_headers_resume_without_it() {
+    use lagrasp::run_dir::{LOSSES_HEADER_BEFORE_CRITIC_LIVE, LOSSES_HEADER_BEFORE_LOW};
     let base = std::env::temp_dir().join(format!("lagrasp-latent-low-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
-    let (a, b) = (base.join("through"), base.join("old-header"));
+    let a = base.join("through");
     // A floor of 16: a row is flagged as soon as one unit is 0 in every environment.
     let cfg = TrainConfig {
         episodes: 12,
@@ -584,11 +586,9 @@ fn latent_low_flags_rows_and_old_headers_resume_without_it() {
     lagrasp::train::run(cfg.clone(), &sc, &dev, &a, &RunOptions::default()).unwrap();
     let text = std::fs::read_to_string(a.join("losses.csv")).unwrap();
     let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    assert_eq!(header.last(), Some(&"latent_low"));
-    let (live, low) = (
-        header.iter().position(|&h| h == "latent_live").unwrap(),
-        header.len() - 1,
-    );
+    assert_eq!(header[header.len() - 2..], ["latent_low", "critic_live"]);
+    let col = |name: &str| header.iter().position(|&h| h == name).unwrap();
+    let (live, low, critic) = (col("latent_live"), col("latent_low"), col("critic_live"));
     for r in read_csv(&a.join("losses.csv")) {
         assert_eq!(r.len(), header.len(), "{r:?}");
         // A window whose steps all had 16 live units has the row's step among them.
@@ -597,31 +597,63 @@ fn latent_low_flags_rows_and_old_headers_resume_without_it() {
         if share == 1.0 {
             assert_eq!(r[low], "0", "{r:?}");
         }
+        // Every row is at a step that ended an episode, so each has its critic's share.
+        let c: f64 = r[critic].parse().unwrap();
+        assert!(
+            (0.0..=1.0).contains(&c) && (c * 20.0).fract() == 0.0,
+            "{r:?}"
+        );
     }
-    // The same run halted at its first checkpoint, its losses.csv rewritten to the old header
-    // (the column dropped), then resumed: the old layout goes on.
+    // The same run halted at its first checkpoint, its losses.csv rewritten to an old header
+    // (the last one or two columns dropped), then resumed: the old layout goes on.
     let halted = RunOptions {
         halt_after_checkpoint: Some(4),
         ..Default::default()
     };
-    lagrasp::train::run(cfg.clone(), &sc, &dev, &b, &halted).unwrap();
-    let p = b.join("losses.csv");
-    let old: String = std::fs::read_to_string(&p)
-        .unwrap()
-        .lines()
-        .map(|l| format!("{}\n", l.rsplit_once(',').unwrap().0))
-        .collect();
-    assert!(old.starts_with(lagrasp::run_dir::LOSSES_HEADER_BEFORE_LOW));
-    std::fs::write(&p, old).unwrap();
     let resumed = RunOptions {
         resume: true,
         ..Default::default()
     };
-    lagrasp::train::run(cfg, &sc, &dev, &b, &resumed).unwrap();
-    let text_b = std::fs::read_to_string(&p).unwrap();
-    let want: String = text
-        .lines()
-        .map(|l| format!("{}\n", l.rsplit_once(',').unwrap().0))
-        .collect();
-    assert_eq!(text_b, want);
+    let drop_last = |text: &str, k: usize| -> String {
+        text.lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                format!("{}\n", f[..f.len() - k].join(","))
+            })
+            .collect()
+    };
+    for (k, old_header) in [
+        (1, LOSSES_HEADER_BEFORE_CRITIC_LIVE),
+        (2, LOSSES_HEADER_BEFORE_LOW),
+    ] {
+        let b = base.join(format!("old-header-{k}"));
+        lagrasp::train::run(cfg.clone(), &sc, &dev, &b, &halted).unwrap();
+        let p = b.join("losses.csv");
+        let old = drop_last(&std::fs::read_to_string(&p).unwrap(), k);
+        assert_eq!(old.lines().next(), Some(old_header));
+        std::fs::write(&p, old).unwrap();
+        lagrasp::train::run(cfg.clone(), &sc, &dev, &b, &resumed).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            drop_last(&text, k),
+            "{old_header}"
+        );
+    }
+    // A header this version never wrote is refused, naming the file, before any file changes.
+    let c = base.join("unknown-header");
+    lagrasp::train::run(cfg.clone(), &sc, &dev, &c, &halted).unwrap();
+    let p = c.join("losses.csv");
+    let bad = std::fs::read_to_string(&p)
+        .unwrap()
+        .replacen("rec_loss", "reconstruction", 1);
+    std::fs::write(&p, &bad).unwrap();
+    let before = std::fs::read_to_string(c.join("metrics.csv")).unwrap();
+    let e = lagrasp::train::run(cfg, &sc, &dev, &c, &resumed).unwrap_err();
+    let e = format!("{e:#}");
+    assert!(e.contains("losses.csv") && e.contains("header"), "{e}");
+    assert_eq!(std::fs::read_to_string(&p).unwrap(), bad);
+    assert_eq!(
+        std::fs::read_to_string(c.join("metrics.csv")).unwrap(),
+        before
+    );
 }

@@ -22,7 +22,7 @@ use super::cacla::{CaclaConfig, LatentBatch, PixelBatch, UpdateStats};
 use super::cpu_learner::{Networks, ACTOR_SIZES, NET_SIZES};
 use super::nets::{
     actor, frames_to_tensor, initialise_now, polyak_update, rows_to_tensor, tensor_to_rows,
-    tensor_to_vec, AutoencoderCritic, Head, ACTIONS, LATENT,
+    tensor_to_vec, AutoencoderCritic, Head, ACTIONS, HEAD_HIDDEN, LATENT,
 };
 
 /// A learner's state as burnpack blobs (see [`BurnLearner::to_bytes`]).
@@ -117,6 +117,19 @@ impl BurnLearner {
         let c = self.net.critic.valid();
         let d = self.device.clone().inner();
         tensor_to_vec(c.forward(rows_to_tensor(phi, &d)))
+    }
+
+    /// The critic head's hidden units (of 20) that are > 0 for some φ.
+    pub fn critic_live(&self, phi: &[[f32; LATENT]]) -> Result<usize> {
+        if phi.is_empty() {
+            return Ok(0);
+        }
+        let c = self.net.critic.valid();
+        let d = self.device.clone().inner();
+        let h: Vec<[f32; HEAD_HIDDEN]> = tensor_to_rows(c.hidden(rows_to_tensor(phi, &d)))?;
+        Ok((0..HEAD_HIDDEN)
+            .filter(|&j| h.iter().any(|r| r[j] > 0.0))
+            .count())
     }
 
     /// One Adam step of Eq. 5 on a pixel minibatch: reconstruction + weighted TD on V(f(s)).

@@ -1549,6 +1549,20 @@ impl CpuLearner {
             .collect()
     }
 
+    /// The critic head's hidden units (of 20) that are > 0 for some φ (see
+    /// [`super::learner::Learner::critic_live`]).
+    pub fn critic_live(&self, phi: &[[f32; LATENT]]) -> usize {
+        let mut h = [0.0; HEAD_HIDDEN];
+        let mut live = [false; HEAD_HIDDEN];
+        for p in phi {
+            critic_head(&self.nets.net, p, &mut h);
+            for (l, x) in live.iter_mut().zip(&h) {
+                *l |= *x > 0.0;
+            }
+        }
+        live.iter().filter(|&&l| l).count()
+    }
+
     /// y = r + γ (1 − terminal) V′(φ′), from the target critic.
     fn td_targets(&self, phi_next: &[[f32; LATENT]], r: &[f32], terminal: &[bool]) -> Vec<f32> {
         let mut h = [0.0; HEAD_HIDDEN];

@@ -171,6 +171,17 @@ impl Learner {
         }
     }
 
+    /// The critic head's hidden ReLUs (of 20) that are > 0 for some φ of `phi`. V is linear in
+    /// them, so 0 means V is one constant on these latents: δ then says nothing about the state,
+    /// and CACLA's actor steps (taken where δ > 0) follow the noise (`losses.csv`'s
+    /// `critic_live`).
+    pub fn critic_live(&self, phi: &[[f32; LATENT]]) -> Result<usize> {
+        match self {
+            Self::Cpu(l) => Ok(l.critic_live(phi)),
+            Self::Burn(l) => l.critic_live(phi),
+        }
+    }
+
     /// One Adam step of Eq. 5 on a pixel minibatch: reconstruction + weighted TD on V(f(s)).
     pub fn pixel_update(&mut self, b: &PixelBatch) -> Result<UpdateStats> {
         match self {
@@ -281,6 +292,39 @@ mod tests {
                 let want = 0.99f32.powi(4 - k as i32);
                 assert!((v - want).abs() < 0.05, "{be:?}: V({k}) = {v}, want {want}");
             }
+        }
+    }
+
+    /// `critic_live` counts the hidden units > 0 for some φ, the same in both learners: with
+    /// 15 of the 20 biases at −100 (dead for every φ in [0, 1]¹⁶) and 5 at +100, it says 5.
+    #[test]
+    fn critic_live_counts_the_hidden_units_on_for_some_latent() {
+        use super::super::cpu_learner::{t, NET_OFF};
+        use super::super::nets::HEAD_HIDDEN;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let phi: Vec<[f32; LATENT]> = (0..12)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0.0..1.0)))
+            .collect();
+        let cfg = CaclaConfig::default();
+        let mut n = Learner::initial_networks(&cfg, 8);
+        let mut counts = Vec::new();
+        for be in backends() {
+            let l = Learner::with_networks(cfg.clone(), &be, &n).unwrap();
+            counts.push(l.critic_live(&phi).unwrap());
+            assert_eq!(
+                l.critic_live(&[]).unwrap(),
+                0,
+                "{be:?}: no latent, no live unit"
+            );
+        }
+        assert_eq!(counts[0], counts[1], "the two learners disagree");
+        for j in 0..HEAD_HIDDEN {
+            n.net[NET_OFF[t::V1B] + j] = if j < 15 { -100.0 } else { 100.0 };
+        }
+        for be in backends() {
+            let l = Learner::with_networks(cfg.clone(), &be, &n).unwrap();
+            assert_eq!(l.critic_live(&phi).unwrap(), 5, "{be:?}");
         }
     }
 

@@ -117,7 +117,12 @@ impl Head {
 
     /// The linear output (the critic's V(φ)).
     pub fn forward(&self, phi: Tensor<2>) -> Tensor<2> {
-        self.l2.forward(relu(self.l1.forward(phi)))
+        self.l2.forward(self.hidden(phi))
+    }
+
+    /// The hidden layer relu(W1·φ + b1), `[N, 20]`.
+    pub fn hidden(&self, phi: Tensor<2>) -> Tensor<2> {
+        relu(self.l1.forward(phi))
     }
 
     /// The tanh output (the actor's mean action Ac(φ) ∈ (-1, 1)²).
