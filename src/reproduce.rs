@@ -717,12 +717,14 @@ pub fn reproduce(
 }
 
 /// The rate a plan assumes where `out` has no finished run to measure one from: environment
-/// steps/s per run, measured on this project's 2-core machine with two runs at a time (the
-/// `cpu` preset's `static-d7-s1` 5.93 and `none-d7-s1` 5.96, `docs/reproduce-cpu-v7`).
-pub const PLAN_STEPS_PER_S: f64 = 5.9;
-/// Environment steps per episode a plan assumes without a finished run (the same two runs:
-/// 31 and 40; the 50-step limit bounds it).
-pub const PLAN_STEPS_PER_EPISODE: f64 = 36.0;
+/// steps/s per run from pixels, measured on this project's 2-core machine with two runs at a
+/// time: the mean of the first 9 finished runs of `docs/reproduce-pixels-v9` (19.6-28.7, the
+/// Zen 5 with AVX-512, 2026-12-25). It was 5.9 from `docs/reproduce-cpu-v7` (a Zen 3 without
+/// AVX-512, before the learner's AVX-512 kernels): the figure is the machine's.
+pub const PLAN_STEPS_PER_S: f64 = 22.5;
+/// Environment steps per episode a plan assumes without a finished run (the same 9 runs:
+/// 11.5-39.7; the 50-step limit bounds it).
+pub const PLAN_STEPS_PER_EPISODE: f64 = 26.6;
 /// [`PLAN_STEPS_PER_S`] for a preset of `observation = "state"`: the mean of the 11 finished
 /// runs of `docs/reproduce-state-v8` (96-280 env steps/s, two to four runs at a time on 2 cores).
 pub const PLAN_STATE_STEPS_PER_S: f64 = 163.0;

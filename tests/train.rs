@@ -103,11 +103,14 @@ fn a_short_cpu_run_writes_metrics_and_finite_losses() {
     assert!(ae_updates > 0 && latent_updates > 0, "{last:?}");
     // Each row holds the means since the previous row: the four losses (empty where that
     // window had no update of the kind), then φ's live share in [0, 1], its spread and its
-    // relative spread, and the ITM's threshold at the row's step; last, `latent_low` (0 or 1).
+    // relative spread, and the ITM's threshold at the row's step; then `latent_low` (0 or 1);
+    // last, `critic_live`, a share of the critic's 20 hidden units.
     let mut with_losses = 0;
     for r in &losses {
-        assert_eq!(r.len(), 16, "{r:?}");
+        assert_eq!(r.len(), 17, "{r:?}");
         assert!(r[15] == "0" || r[15] == "1", "{r:?}");
+        let c: f32 = r[16].parse().unwrap();
+        assert!((0.0..=1.0).contains(&c), "critic_live {c}");
         for v in r[2..6].iter().filter(|v| !v.is_empty()) {
             let x: f32 = v.parse().unwrap();
             assert!(x.is_finite() && x >= 0.0, "loss {x}");
