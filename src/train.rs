@@ -269,8 +269,10 @@ impl Trainer {
         let states = env.state_spec.map_or(Vec::new(), |spec| env.states(spec));
         let renderer = Renderer::new(device, scene)?;
         let backend = LearnerBackend::for_device(device)?;
-        let learner = Learner::from_state(cfg.cacla.clone(), &backend, st.learner)
+        let mut learner = Learner::from_state(cfg.cacla.clone(), &backend, st.learner)
             .with_context(|| format!("cannot restore the networks from {}", path.display()))?;
+        // The Eq. 5 updates so far (`cacla.encoder_delay`; the burn learner does not keep it).
+        learner.set_pixel_updates(st.losses.ae_updates);
         Ok(Self {
             env,
             renderer,

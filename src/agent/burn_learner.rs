@@ -46,6 +46,10 @@ pub struct BurnLearner {
     pub target: AutoencoderCritic,
     net_opt: ModuleOptimizer,
     actor_opt: ModuleOptimizer,
+    /// Eq. 5 updates made so far, for `cacla.encoder_delay` (the CPU learner counts them in its
+    /// decoder's Adam steps). Not in [`LearnerBytes`]: a restored learner is told it
+    /// ([`BurnLearner::set_pixel_updates`]).
+    pixel_updates: u64,
 }
 
 fn adam(eps: f32) -> ModuleOptimizer {
@@ -95,6 +99,7 @@ impl BurnLearner {
             device,
             net,
             target,
+            pixel_updates: 0,
         }
     }
 
@@ -148,7 +153,14 @@ impl BurnLearner {
         let y = Tensor::from_inner(y);
 
         let s = frames_to_tensor(&b.s.packed(), &self.device);
+        // `encoder_delay`: f steps once the decoder has made that many steps. Until then φ is
+        // cut from the graph, so f has no gradient and burn's Adam leaves it and its state as
+        // they are (its first step is Adam's first, as in the CPU learner).
         let phi = self.net.encoder.forward(s.clone());
+        let phi = match self.pixel_updates < self.cfg.encoder_delay as u64 {
+            true => phi.detach(),
+            false => phi,
+        };
         let rec = self.net.decoder.forward(phi.clone());
         let v = self.net.critic.forward(phi);
         let delta = y - v;
@@ -166,7 +178,13 @@ impl BurnLearner {
         let critic_loss = scalar(l_critic.detach().inner(), "critic loss")?;
         let g = GradientsParams::from_module(&mut grads, &self.net);
         self.net = self.net_opt.step(self.cfg.lr_critic, self.net.clone(), g);
+        self.pixel_updates += 1;
         Ok(UpdateStats::new(td_error, rec_loss, critic_loss, 0.0))
+    }
+
+    /// The Eq. 5 updates a restored learner had made (`encoder_delay` counts them).
+    pub fn set_pixel_updates(&mut self, n: u64) {
+        self.pixel_updates = n;
     }
 
     /// One latent step: the critic head on (φ, r, φ′) and CACLA's actor step where δ > 0.

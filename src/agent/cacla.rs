@@ -81,8 +81,10 @@ pub struct CaclaConfig {
     /// first learned to read φ pushes no longer one way. Measured over 20 seeds of the v7 pixel
     /// config (`examples/latent_probe.rs probe --set cacla.encoder_delay=100`): 100 leaves every
     /// seed 15-16 live units of 16 after 500 Eq. 5 updates, all varying (0 leaves 12 seeds
-    /// below 12). A pixel preset should set 100. Run by the CPU learner only. Not in the
-    /// checkpoint (its format is unchanged): a resumed run takes it from its `config.toml`.
+    /// below 12). A pixel preset should set 100. Both learners run it (the burn learner since
+    /// 2026-12-25, by cutting φ from the graph of f until then). Not in the checkpoint (its
+    /// format is unchanged): a resumed run takes it from its `config.toml`, and the count of
+    /// Eq. 5 updates from the trainer's.
     #[serde(
         serialize_with = "crate::text_only::serialize",
         deserialize_with = "delay_or_default"

@@ -53,16 +53,8 @@ impl LearnerState {
     }
 }
 
-/// What only the CPU learner runs: `cacla.latent_lr_scale` other than 1, `cacla.encoder_delay`
-/// other than 0.
+/// What only the CPU learner runs: `cacla.latent_lr_scale` other than 1.
 fn cpu_only(cfg: &CaclaConfig, backend: &LearnerBackend) -> Result<()> {
-    if matches!(backend, LearnerBackend::Burn(_)) && cfg.encoder_delay != 0 {
-        bail!(
-            "field `cacla.encoder_delay` = {} is run by the CPU learner only: train with \
-             --device cpu, or leave it at 0",
-            cfg.encoder_delay
-        );
-    }
     if matches!(backend, LearnerBackend::Burn(_)) && cfg.latent_lr_scale != 1.0 {
         bail!(
             "field `cacla.latent_lr_scale` = {} is run by the CPU learner only: train with \
@@ -121,6 +113,15 @@ impl Learner {
                 b.kind()
             ),
         })
+    }
+
+    /// Tells a restored learner how many Eq. 5 updates it had made (`cacla.encoder_delay`
+    /// counts them): the burn learner's checkpoint holds burn's Adam state, not the count; the
+    /// CPU learner has it in its Adam steps, and ignores this.
+    pub fn set_pixel_updates(&mut self, n: u64) {
+        if let Self::Burn(l) = self {
+            l.set_pixel_updates(n);
+        }
     }
 
     /// Everything needed to continue training.
@@ -447,6 +448,75 @@ mod tests {
                 .to_string();
             assert!(e.contains("NaN") && e.contains("diverged"), "{e}");
         }
+    }
+
+    /// `cacla.encoder_delay = 2` in both learners: the first two Eq. 5 updates leave f as it
+    /// was and train the rest, the third moves f; the two learners agree to float rounding; and
+    /// a learner restored after the first update, told its count, goes on bit for bit as the
+    /// one that never stopped (the burn learner's checkpoint does not hold the count).
+    #[test]
+    fn encoder_delay_holds_the_encoder_in_both_learners() {
+        use super::super::cpu_learner::{t, NET_OFF};
+        use crate::render::cpu::CpuRenderer;
+        use crate::scene::SceneSpec;
+        use crate::sim::VecEnv;
+        let sc = SceneSpec::default_scene();
+        let env = VecEnv::new(&sc, 8, 4, 2).unwrap();
+        let mut frames = Vec::new();
+        env.render_cpu(&CpuRenderer::new(&sc), &mut frames);
+        let n = 8;
+        let r: Vec<f32> = (0..n).map(|i| [0.0, 10.0, -10.0, 0.3][i % 4]).collect();
+        let b = PixelBatch {
+            s: (&frames).into(),
+            s_next: (&frames).into(),
+            a: &vec![[0.0; 2]; n],
+            r: &r,
+            terminal: &vec![false; n],
+            weight: &vec![1.0; n],
+        };
+        let cfg = CaclaConfig {
+            encoder_delay: 2,
+            ..Default::default()
+        };
+        let f = 0..NET_OFF[t::DFW];
+        let mut ends = Vec::new();
+        for be in backends() {
+            let mut l = Learner::new(cfg.clone(), &be, 6).unwrap();
+            let mut restored: Option<Learner> = None;
+            for k in 0..3 {
+                let before = l.networks().net;
+                l.pixel_update(&b).unwrap();
+                match restored.as_mut() {
+                    None => {
+                        let mut r = Learner::from_state(cfg.clone(), &be, l.state().unwrap());
+                        r.as_mut().unwrap().set_pixel_updates(1);
+                        restored = r.ok();
+                    }
+                    Some(r) => {
+                        r.pixel_update(&b).unwrap();
+                    }
+                }
+                let after = l.networks().net;
+                assert_eq!(
+                    after[f.clone()] != before[f.clone()],
+                    k == 2,
+                    "{be:?}: update {k}"
+                );
+                assert!(after[f.end..] != before[f.end..], "{be:?}: update {k}");
+            }
+            let restored = restored.unwrap().networks();
+            assert!(
+                restored == l.networks(),
+                "{be:?}: the restored learner differs"
+            );
+            ends.push(l.networks().net);
+        }
+        let d = ends[0]
+            .iter()
+            .zip(&ends[1])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(d < 1e-5, "the two learners differ by {d}");
     }
 
     #[test]
