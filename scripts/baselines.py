@@ -30,7 +30,7 @@ import sys
 # (mode, method, folder pattern with {s}, seeds). Seeds are those of the runs compared: protocol
 # v9's test seeds 101-103 in state mode (the baselines ran three of its five), the development
 # seeds 1-3 from pixels (the only seeds with pixel runs of protocol v9's config when the baselines
-# were fixed), and the pixel protocol's test seeds where its runs have landed.
+# were fixed), and the pixel protocol's five test seeds (all 15 runs landed on 2026-12-25).
 METHODS = [
     ("state", "Deep ICAC (v9)", "docs/reproduce-state-v9/runs/none-d7-s{s}", [101, 102, 103]),
     ("state", "static, D_max 7 (v9)", "docs/reproduce-state-v9/runs/static-d7-s{s}", [101, 102, 103]),
@@ -39,8 +39,8 @@ METHODS = [
     ("state", "SAC (SB3)", "docs/baselines/runs/sac-state-s{s}", [101, 102, 103]),
     ("state", "PPO (SB3)", "docs/baselines/runs/ppo-state-s{s}", [101, 102, 103]),
     ("rgb", "LA, D_max 7 (pixels, x0-v9)", "docs/probes-pixels-v9/runs/x0-v9-la-s{s}", [1, 2, 3]),
-    ("rgb", "Deep ICAC (pixels v9)", "docs/reproduce-pixels-v9/runs/none-d7-s{s}", [101, 102, 103]),
-    ("rgb", "LA, D_max 7 (pixels v9)", "docs/reproduce-pixels-v9/runs/la-d7-s{s}", [101, 102, 103]),
+    ("rgb", "Deep ICAC (pixels v9)", "docs/reproduce-pixels-v9/runs/none-d7-s{s}", [101, 102, 103, 104, 105]),
+    ("rgb", "LA, D_max 7 (pixels v9)", "docs/reproduce-pixels-v9/runs/la-d7-s{s}", [101, 102, 103, 104, 105]),
     ("rgb", "SAC (SB3)", "docs/baselines/runs/sac-rgb-50k-s{s}", [1, 2, 3]),
     ("rgb", "PPO (SB3)", "docs/baselines/runs/ppo-rgb-50k-s{s}", [1, 2, 3]),
     ("rgb", "PPO (SB3), first budget", "docs/baselines/runs/ppo-rgb-s{s}", [1, 2, 3]),
