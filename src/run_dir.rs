@@ -14,7 +14,7 @@
 //! [`RunFiles::reopen`] trims a resumed run's CSVs back to them.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
@@ -259,6 +259,11 @@ macro_rules! losses_header_before_low {
 /// ([`LOSSES_HEADER_BEFORE_CRITIC_LIVE`]) goes on without it.
 pub const LOSSES_HEADER: &str = concat!(losses_header_before_low!(), ",latent_low,critic_live");
 
+/// How many columns [`LOSSES_HEADER`] has.
+fn losses_width() -> usize {
+    LOSSES_HEADER.split(',').count()
+}
+
 /// `losses.csv`'s header before `critic_live` (runs started before 2026-12-25).
 pub const LOSSES_HEADER_BEFORE_CRITIC_LIVE: &str =
     concat!(losses_header_before_low!(), ",latent_low");
@@ -298,7 +303,7 @@ impl RunFiles {
             dir: dir.to_path_buf(),
             tb: None,
             lockstep: Vec::new(),
-            losses_columns: LOSSES_HEADER.split(',').count(),
+            losses_columns: losses_width(),
         };
         // The headers are in the files from the start (a run read before its first episode).
         files.flush()?;
@@ -309,8 +314,8 @@ impl RunFiles {
     /// `metrics_rows` / `losses_rows` / `eval_rows` rows (rows written after the checkpoint are
     /// redone).
     pub fn reopen(dir: &Path, metrics_rows: u64, losses_rows: u64, eval_rows: u64) -> Result<Self> {
-        // Each file's writer and its header.
-        let keep = |name: &str, rows: u64| -> Result<(BufWriter<File>, String)> {
+        // Trims a file to its header and first `rows` rows; its writer appends after them.
+        let keep = |name: &str, rows: u64| -> Result<BufWriter<File>> {
             let p = dir.join(name);
             let text = std::fs::read_to_string(&p)
                 .with_context(|| format!("cannot read {} to resume", p.display()))?;
@@ -328,14 +333,16 @@ impl RunFiles {
                 .append(true)
                 .open(&p)
                 .with_context(|| format!("cannot reopen {}", p.display()))?;
-            Ok((BufWriter::new(f), kept[0].to_string()))
+            Ok(BufWriter::new(f))
         };
         // `losses.csv`'s layout, before any file is touched: today's or an older one, which is
         // a start of today's (columns are only ever added at the end).
         let p = dir.join("losses.csv");
-        let text = std::fs::read_to_string(&p)
+        let mut header = String::new();
+        File::open(&p)
+            .and_then(|f| BufReader::new(f).read_line(&mut header))
             .with_context(|| format!("cannot read {} to resume", p.display()))?;
-        let header = text.lines().next().unwrap_or("");
+        let header = header.trim_end_matches(['\n', '\r']);
         let losses_columns = header.split(',').count();
         let today: Vec<&str> = LOSSES_HEADER.split(',').collect();
         anyhow::ensure!(
@@ -344,13 +351,13 @@ impl RunFiles {
              or a start of it); resume the run with the version that began it",
             p.display()
         );
-        let metrics = keep("metrics.csv", metrics_rows)?.0;
-        let (losses, _) = keep("losses.csv", losses_rows)?;
+        let metrics = keep("metrics.csv", metrics_rows)?;
+        let losses = keep("losses.csv", losses_rows)?;
         Ok(Self {
             losses_columns,
             metrics,
             losses,
-            eval: keep("eval.csv", eval_rows)?.0,
+            eval: keep("eval.csv", eval_rows)?,
             dir: dir.to_path_buf(),
             tb: None,
             lockstep: Vec::new(),
@@ -401,7 +408,7 @@ impl RunFiles {
         );
         // A file of an older layout gets its own columns, the first of today's.
         let line: String = match self.losses_columns {
-            n if n == LOSSES_HEADER.split(',').count() => line,
+            n if n == losses_width() => line,
             n => line.split(',').take(n).collect::<Vec<_>>().join(","),
         };
         writeln!(self.losses, "{line}")?;
