@@ -24,10 +24,13 @@ meaning with 8 environments (README.md, "Hyperparameters"); ``--set KEY=VALUE`` 
 - ``policy.zip``: the final acting network, SB3's ``BasePolicy.save`` of SAC's actor or PPO's
   policy (no critic, optimiser or buffer: ``stable_baselines3.sac.policies.Actor.load`` /
   ``stable_baselines3.common.policies.ActorCriticPolicy.load``, then ``.predict``).
-- ``checkpoint/``: every ``--checkpoint-every`` env steps, the whole model (SB3's ``save``,
-  ``model.zip``), SAC's replay buffer and the logs' lengths. A run started again on the same
-  folder resumes from it. It is removed when the run finishes; with ``--keep-checkpoint`` it is
-  written once more at the end and kept, and a later call with a larger ``--env-steps`` goes on.
+- ``checkpoint/``: every ``--checkpoint-every`` env steps, and when the process gets SIGTERM or
+  SIGINT (then it stops, exit status 3), the whole model (SB3's ``save``, ``model.zip``), the
+  filled part of SAC's replay buffer (``replay_buffer.npz``, compressed) and the logs' lengths.
+  A run started again on the same folder resumes from it. It is removed when the run finishes;
+  with ``--keep-checkpoint`` it is written once more at the end and kept, and a later call with
+  a larger ``--env-steps`` goes on. ``carry.sh`` moves unfinished folders to another machine
+  through git.
 - ``sb3_log/<env steps at start>/progress.csv``: SB3's own logger (losses, entropy coefficient).
 """
 
@@ -35,12 +38,14 @@ from __future__ import annotations
 
 import argparse
 import ast
+import fcntl
 import inspect
 import json
 import math
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -56,6 +61,9 @@ from lagrasp import evaluate
 METRICS_HEADER = "episode,env,ext_return,success,toppled,steps,wall_s,env_steps"
 EVAL_HEADER = "episodes,env_steps,success_rate,topple_rate,mean_return,mean_steps"
 CKPT, CKPT_NEW, CKPT_OLD = "checkpoint", "checkpoint.new", "checkpoint.old"
+#: The replay buffer's arrays that a checkpoint keeps (SB3's ``ReplayBuffer``, in its layout
+#: ``[buffer_size // n_envs, n_envs, ...]``).
+BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 #: Keys of config.json that a resumed run must share with the folder's run.
 SAME_RUN = ("algo", "obs_mode", "seed", "envs", "scene", "state_time", "time_limit", "policy",
             "hyperparameters")
@@ -226,12 +234,71 @@ def find_checkpoint(out: Path) -> Path | None:
     return None
 
 
+def save_buffer(rb, path: Path) -> None:
+    """The filled rows of SAC's replay buffer, compressed (``np.savez_compressed``), with its
+    write position: 20 to 60 times smaller than SB3's ``save_replay_buffer``, which pickles the
+    whole allocation (a 50,000-step rgb buffer is 600 MB of frames, mostly of a still scene)."""
+    n = rb.buffer_size if rb.full else rb.pos
+    arrays = {k: getattr(rb, k)[:n] for k in BUFFER_ARRAYS
+              if getattr(rb, k, None) is not None}
+    with open(path, "wb") as f:
+        # SB3's rb.buffer_size counts rows of n_envs transitions.
+        np.savez_compressed(f, pos=np.int64(rb.pos), full=np.bool_(rb.full),
+                            buffer_size=np.int64(rb.buffer_size), n_envs=np.int64(rb.n_envs),
+                            **arrays)
+
+
+def load_buffer(rb, path: Path) -> None:
+    """Fills ``rb`` (the buffer of a model just loaded, allocated by its hyperparameters) from
+    :func:`save_buffer`'s file; a buffer of another size or layout is refused."""
+    with np.load(path) as z:
+        size, n_envs = int(z["buffer_size"]), int(z["n_envs"])
+        if (size, n_envs) != (rb.buffer_size, rb.n_envs):
+            raise SystemExit(f"{path}: {size} rows x {n_envs} envs, the model's buffer is "
+                             f"{rb.buffer_size} x {rb.n_envs}")
+        for k in BUFFER_ARRAYS:
+            if getattr(rb, k, None) is None:
+                continue
+            if k not in z.files:
+                raise SystemExit(f"{path}: no array {k!r}")
+            a = z[k]
+            dst = getattr(rb, k)
+            if a.shape[1:] != dst.shape[1:] or a.shape[0] > dst.shape[0] or a.dtype != dst.dtype:
+                raise SystemExit(f"{path}: {k} is {a.dtype}{a.shape}, the buffer's "
+                                 f"{dst.dtype}{dst.shape}")
+            dst[: a.shape[0]] = a
+        rb.pos, rb.full = int(z["pos"]), bool(z["full"])
+
+
+class StopSignal:
+    """SIGTERM or SIGINT asks for a stop: training goes on to the next point where a checkpoint
+    can be written (at most one update away), writes it and stops with exit status 3, so that
+    the same command resumes there. A second signal is handled as Python's default."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self.previous = {s: signal.signal(s, self.handle) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            self.restore()
+            signal.raise_signal(signum)
+            return
+        self.signal = signum
+        print(f"{signal.Signals(signum).name}: stopping at the next checkpoint", flush=True)
+
+    def restore(self) -> None:
+        for s, h in self.previous.items():
+            signal.signal(s, h)
+
+
 class Logger:
     """metrics.csv, eval.csv, checkpoints and held-out evaluations of one run (an SB3 callback
     calls :meth:`on_step` after every lockstep and :meth:`on_rollout_start` between updates)."""
 
-    def __init__(self, args, model, state: dict[str, Any], eval_kwargs: dict[str, Any]):
-        self.args, self.model = args, model
+    def __init__(self, args, model, state: dict[str, Any], eval_kwargs: dict[str, Any],
+                 stop: StopSignal | None = None):
+        self.args, self.model, self.stop = args, model, stop
         self.episodes = state["episodes"]
         self.evals = state["evals"]
         self.eval_mark = state["eval_mark"]
@@ -295,6 +362,10 @@ class Logger:
         """Between two updates (PPO: after one; SAC: after its gradient steps), where the model,
         its replay buffer and the logs agree: the checkpoint's moment."""
         steps = self.model.num_timesteps
+        if self.stop is not None and self.stop.signal is not None:
+            self.checkpoint()
+            self.halted = True
+            return
         if steps >= self.next_ckpt:
             self.checkpoint()
             every = self.args.checkpoint_every
@@ -317,8 +388,8 @@ class Logger:
         shutil.rmtree(new, ignore_errors=True)
         new.mkdir()
         self.model.save(new / "model.zip")
-        if hasattr(self.model, "replay_buffer"):
-            self.model.save_replay_buffer(new / "replay_buffer.pkl")
+        if getattr(self.model, "replay_buffer", None) is not None:
+            save_buffer(self.model.replay_buffer, new / "replay_buffer.npz")
         (new / "state.json").write_text(json.dumps(self.state(), indent=2) + "\n")
         old = out / CKPT_OLD
         shutil.rmtree(old, ignore_errors=True)
@@ -417,11 +488,18 @@ def main(argv=None) -> int:
             config["hyperparameters"]["buffer_size"] = old["hyperparameters"]["buffer_size"]
     else:
         config["commands"] = [config["command"]]
+    # One process per folder (carry.sh checks it too); the lock ends with the process.
+    lock = open(out / "lock", "a")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        raise SystemExit(f"{out}: another train.py is running on it (it holds {out / 'lock'})")
     if (out / "summary.json").exists():
         s = json.loads((out / "summary.json").read_text())
         by_episodes = args.episodes is not None and s.get("episodes", 0) >= args.episodes
         if s.get("env_steps", 0) >= args.env_steps or by_episodes:
             print(f"{out}: finished ({s.get('env_steps')} env steps); nothing to do")
+            (out / "lock").unlink()
             return 0
         if find_checkpoint(out) is None:
             raise SystemExit(f"{out} finished at {s.get('env_steps')} env steps without "
@@ -439,7 +517,9 @@ def main(argv=None) -> int:
     if ckpt is not None:
         state = json.loads((ckpt / "state.json").read_text())
         model = algo_cls.load(ckpt / "model.zip", env=venv, device=args.device)
-        if (ckpt / "replay_buffer.pkl").exists():
+        if (ckpt / "replay_buffer.npz").exists():
+            load_buffer(model.replay_buffer, ckpt / "replay_buffer.npz")
+        elif (ckpt / "replay_buffer.pkl").exists():  # checkpoints written before 2026-12-25
             model.load_replay_buffer(ckpt / "replay_buffer.pkl")
         state["resumes"] = state.get("resumes", 0) + 1
         # New placements and exploration after a resume (a fresh seed would replay the first).
@@ -456,7 +536,8 @@ def main(argv=None) -> int:
     model.set_logger(configure(str(out / "sb3_log" / str(state["env_steps"])), ["csv"]))
 
     eval_kwargs = dict(env_kwargs, envs=args.envs)
-    logger = Logger(args, model, state, eval_kwargs)
+    stop = StopSignal()
+    logger = Logger(args, model, state, eval_kwargs, stop)
     remaining = args.env_steps - model.num_timesteps
     try:
         if remaining > 0:
@@ -464,9 +545,15 @@ def main(argv=None) -> int:
                         reset_num_timesteps=False)
     finally:
         logger.close()
+        stop.restore()
     if logger.halted:
-        print(f"{out}: halted after the checkpoint at {model.num_timesteps} env steps", flush=True)
+        ckpt_steps = json.loads((out / CKPT / "state.json").read_text())["env_steps"]
+        why = f" ({signal.Signals(stop.signal).name})" if stop.signal is not None else ""
+        print(f"{out}: halted{why} after the checkpoint at {ckpt_steps} env steps; the same "
+              "command resumes there", flush=True)
         return 3
+    if stop.signal is not None:  # the signal came after the last update: finish as usual
+        print(f"{signal.Signals(stop.signal).name} came after the last update; finishing", flush=True)
     logger.progress()
     train_wall = logger.wall_s()
     if args.keep_checkpoint:
@@ -500,6 +587,7 @@ def main(argv=None) -> int:
     if not args.keep_checkpoint:
         shutil.rmtree(out / CKPT, ignore_errors=True)
         shutil.rmtree(out / CKPT_OLD, ignore_errors=True)
+    (out / "lock").unlink(missing_ok=True)  # a finished folder is committed as it is
     print(f"{out}: {summary['env_steps']} env steps, {summary['episodes']} episodes in "
           f"{train_wall:.0f} s ({summary['env_steps_per_s']:.1f} env steps/s); held-out success "
           f"{100 * h['success_rate']:.1f}%, topples {100 * h['topple_rate']:.1f}%", flush=True)

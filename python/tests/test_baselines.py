@@ -243,7 +243,7 @@ def check_run(out: Path, algo: str, obs_mode: str) -> list[dict]:
     s = json.loads((out / "summary.json").read_text())
     assert s["episodes"] == len(rows) and s["env_steps"] >= int(rows[-1]["env_steps"])
     assert (out / "policy.zip").is_file() and (out / "scene.toml").is_file()
-    assert not (out / "checkpoint").exists()
+    assert not (out / "checkpoint").exists() and not (out / "lock").exists()
     return rows
 
 
@@ -288,7 +288,7 @@ def test_train_resumes_from_its_checkpoint(tmp_path):
     p = train(out, *args, "--halt-after-checkpoint", "200", check=False)
     assert p.returncode == 3, p.stdout + p.stderr
     state = json.loads((out / "checkpoint" / "state.json").read_text())
-    assert state["env_steps"] == 200 and (out / "checkpoint" / "replay_buffer.pkl").is_file()
+    assert state["env_steps"] == 200 and (out / "checkpoint" / "replay_buffer.npz").is_file()
     # Rows logged after the checkpoint (as by a killed run) are dropped and logged again.
     assert "resuming at 200 env steps" in train(out, *args).stdout
     rows = check_run(out, "sac", "state")
@@ -301,6 +301,71 @@ def test_train_resumes_from_its_checkpoint(tmp_path):
     # Another run's folder is refused.
     p = train(out, "--algo", "sac", "--seed", "5", "--env-steps", "400", check=False)
     assert p.returncode != 0 and "holds another run" in p.stderr
+
+
+def load_train_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("baselines_train", TRAIN)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("steps", [40 * 4, 130 * 4])  # the buffer (400) part filled; wrapped
+def test_replay_buffer_checkpoint_round_trip(tmp_path, steps):
+    """train.py's compact replay buffer: loaded into a fresh model, every array, the write
+    position and ``full`` are those of the buffer saved; a buffer of another size is refused."""
+    need_sb3()
+    from stable_baselines3 import SAC
+
+    import lagrasp.sb3 as lsb3
+
+    t = load_train_module()
+    venv = lsb3.make_vec_env(4, seed=6, scene=SCENE, device="cpu", threads=1, obs_mode="state")
+    model = SAC("MlpPolicy", venv, learning_starts=10**6, buffer_size=400, seed=6, device="cpu")
+    model.learn(total_timesteps=steps)
+    rb = model.replay_buffer
+    assert rb.full == (steps > 400)
+    t.save_buffer(rb, tmp_path / "rb.npz")
+    fresh = SAC("MlpPolicy", venv, buffer_size=400, seed=7, device="cpu").replay_buffer
+    t.load_buffer(fresh, tmp_path / "rb.npz")
+    assert (fresh.pos, fresh.full) == (rb.pos, rb.full)
+    for k in t.BUFFER_ARRAYS:
+        assert np.array_equal(getattr(fresh, k), getattr(rb, k)), k
+    other = SAC("MlpPolicy", venv, buffer_size=800, seed=7, device="cpu").replay_buffer
+    with pytest.raises(SystemExit, match="100 rows x 4 envs"):
+        t.load_buffer(other, tmp_path / "rb.npz")
+
+
+def test_train_stops_on_sigterm_with_a_checkpoint_and_resumes(tmp_path):
+    """SIGTERM: the run writes a checkpoint at the next update and exits with status 3; the same
+    command resumes from it."""
+    need_sb3()
+    import signal
+    import time
+
+    out = tmp_path / "sac"
+    cmd = [sys.executable, str(TRAIN), "--out", str(out), "--algo", "sac", "--seed", "8",
+           "--env-steps", "640", "--checkpoint-every", "0", "--eval-every", "0",
+           "--held-out-episodes", "16", "--print-every", "0.2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in p.stdout:
+        if "env steps " in line:  # training has started
+            break
+    time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    rest = p.stdout.read()
+    assert p.wait(timeout=120) == 3, rest
+    state = json.loads((out / "checkpoint" / "state.json").read_text())
+    assert 0 < state["env_steps"] < 640 and "halted (SIGTERM) after the checkpoint at" in rest
+    rows = (out / "metrics.csv").read_text().splitlines()[1:]
+    assert len(rows) >= state["episodes"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"resuming at {state['env_steps']} env steps" in r.stdout
+    s = json.loads((out / "summary.json").read_text())
+    assert s["resumes"] == 1 and s["env_steps"] == 640
 
 
 def test_train_rgb_smoke(tmp_path):
@@ -318,3 +383,71 @@ def test_train_rgb_smoke(tmp_path):
     c = json.loads((out / "config.json").read_text())
     assert c["hyperparameters"]["policy_kwargs"]["features_extractor_class"] == "lagrasp.sb3.GraspCNN"
     held_out_again(out, "sac", "rgb")
+
+
+# -- carry.sh -----------------------------------------------------------------------------------
+
+
+def test_carry_moves_unfinished_runs_through_a_branch_and_keeps_newer_ones(tmp_path):
+    """carry.sh save puts the unfinished folders (checkpoint, no summary.json) alone into one
+    parentless commit on its branch, replaced at the next save; restore brings them back, but
+    keeps a local folder with a newer checkpoint or a finished one. Needs git only."""
+    carry = ROOT / "python" / "baselines" / "carry.sh"
+    env = dict(os.environ, GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t",
+               GIT_COMMITTER_EMAIL="t@t")
+    repo = tmp_path / "repo"
+    repo.mkdir()
+
+    def sh(*args, check=True):
+        p = subprocess.run(args, cwd=repo, env=env, capture_output=True, text=True, timeout=60)
+        assert not check or p.returncode == 0, p.stdout + p.stderr
+        return p
+
+    sh("git", "init", "-q")
+    (repo / ".gitignore").write_text("runs/\n")
+    sh("git", "add", ".gitignore")
+    sh("git", "commit", "-q", "-m", "main")
+    main_head = sh("git", "rev-parse", "HEAD").stdout
+
+    def run(name, steps, finished=False):
+        d = repo / "runs" / "baselines" / name
+        (d / "checkpoint").mkdir(parents=True, exist_ok=True)
+        (d / "checkpoint" / "state.json").write_text(json.dumps({"env_steps": steps}))
+        (d / "checkpoint" / "model.zip").write_bytes(os.urandom(1000))
+        (d / "metrics.csv").write_text(f"rows of {steps}\n")
+        if finished:
+            (d / "summary.json").write_text("{}")
+        return d
+
+    run("a", 200)
+    run("b", 300)
+    run("done", 500, finished=True)
+    assert "a@200 b@300" in sh(str(carry), "save").stdout
+    first = sh("git", "rev-parse", "baselines-wip").stdout
+    files = sh("git", "ls-tree", "-r", "--name-only", "baselines-wip").stdout.split()
+    assert sorted(files) == sorted(f"runs/baselines/{n}/{f}" for n in "ab"
+                                   for f in ("checkpoint/model.zip", "checkpoint/state.json",
+                                             "metrics.csv"))
+    assert sh("git", "rev-list", "--count", "baselines-wip").stdout.strip() == "1"
+    assert sh("git", "rev-parse", "HEAD").stdout == main_head
+    assert sh("git", "status", "--porcelain").stdout == ""  # main's index is untouched
+
+    a_model = (repo / "runs/baselines/a/checkpoint/model.zip").read_bytes()
+    run("a", 400)  # a goes on here; b is lost with the machine
+    import shutil
+
+    shutil.rmtree(repo / "runs/baselines/b")
+    p = sh(str(carry), "restore").stdout
+    assert "a has a checkpoint at 400 env steps here (carried: 200); kept" in p
+    assert "runs/baselines/b restored at 300 env steps" in p
+    assert json.loads((repo / "runs/baselines/a/checkpoint/state.json").read_text())["env_steps"] == 400
+    assert (repo / "runs/baselines/b/metrics.csv").read_text() == "rows of 300\n"
+    shutil.rmtree(repo / "runs")
+    assert "restored at 200" in sh(str(carry), "restore").stdout
+    assert (repo / "runs/baselines/a/checkpoint/model.zip").read_bytes() == a_model
+
+    # A new save replaces the branch's one commit.
+    run("a", 600)
+    sh(str(carry), "save")
+    assert sh("git", "rev-list", "--count", "baselines-wip").stdout.strip() == "1"
+    assert sh("git", "rev-parse", "baselines-wip").stdout != first
