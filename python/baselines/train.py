@@ -27,9 +27,10 @@ meaning with 8 environments (README.md, "Hyperparameters"); ``--set KEY=VALUE`` 
 - ``checkpoint/``: every ``--checkpoint-every`` env steps, and when the process gets SIGTERM or
   SIGINT (then it stops, exit status 3), the whole model (SB3's ``save``, ``model.zip``), the
   filled part of SAC's replay buffer (``replay_buffer.npz``, compressed) and the logs' lengths.
-  A run started again on the same folder resumes from it. It is removed when the run finishes;
-  with ``--keep-checkpoint`` it is written once more at the end and kept, and a later call with
-  a larger ``--env-steps`` goes on. ``carry.sh`` moves unfinished folders to another machine
+  A run started again on the same folder resumes from it. One more is written when training
+  ends (a kill in the held-out evaluation loses that alone); all are removed when the run
+  finishes, unless ``--keep-checkpoint``: then a later call with a larger ``--env-steps`` goes
+  on. ``carry.sh`` moves unfinished folders to another machine
   through git.
 - ``sb3_log/<env steps at start>/progress.csv``: SB3's own logger (losses, entropy coefficient).
 """
@@ -105,6 +106,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--print-every", type=float, default=30.0, help="seconds between progress lines")
     # Tests: stop (as a killed run would) after the first checkpoint at or past N env steps.
     p.add_argument("--halt-after-checkpoint", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--halt-before-held-out", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     a.state_time = a.state_time == "true"
     for name in ("env_steps", "envs", "eval_episodes", "held_out_episodes", "torch_threads"):
@@ -556,8 +558,14 @@ def main(argv=None) -> int:
         print(f"{signal.Signals(stop.signal).name} came after the last update; finishing", flush=True)
     logger.progress()
     train_wall = logger.wall_s()
-    if args.keep_checkpoint:
+    # The trained model's checkpoint, so that a kill during the held-out evaluation costs that
+    # evaluation only (the same command then finds no steps left); removed at the end unless
+    # --keep-checkpoint.
+    last = find_checkpoint(out)
+    if last is None or json.loads((last / "state.json").read_text())["env_steps"] != model.num_timesteps:
         logger.checkpoint()
+    if args.halt_before_held_out:  # a test's stand-in for a kill in the held-out evaluation
+        return 3
     # The acting network alone (no critic, optimiser or buffer): SAC's actor, PPO's policy.
     (model.actor if args.algo == "sac" else model.policy).save(str(out / "policy.zip"))
 

@@ -303,6 +303,20 @@ def test_train_resumes_from_its_checkpoint(tmp_path):
     assert p.returncode != 0 and "holds another run" in p.stderr
 
 
+def test_train_killed_in_the_held_out_evaluation_does_not_train_again(tmp_path):
+    need_sb3()
+    out = tmp_path / "sac"
+    args = ["--algo", "sac", "--seed", "4", "--env-steps", "200", "--checkpoint-every", "0"]
+    p = train(out, *args, "--halt-before-held-out", check=False)
+    assert p.returncode == 3, p.stdout + p.stderr
+    state = json.loads((out / "checkpoint" / "state.json").read_text())
+    assert state["env_steps"] == 200 and not (out / "summary.json").exists()
+    metrics = (out / "metrics.csv").read_text()
+    assert "resuming at 200 env steps" in train(out, *args).stdout
+    assert (out / "metrics.csv").read_text() == metrics  # no step trained again
+    check_run(out, "sac", "state")
+
+
 def load_train_module():
     import importlib.util
 
