@@ -30,8 +30,7 @@ meaning with 8 environments (README.md, "Hyperparameters"); ``--set KEY=VALUE`` 
   A run started again on the same folder resumes from it. One more is written when training
   ends (a kill in the held-out evaluation loses that alone); all are removed when the run
   finishes, unless ``--keep-checkpoint``: then a later call with a larger ``--env-steps`` goes
-  on. ``carry.sh`` moves unfinished folders to another machine
-  through git.
+  on. ``carry.sh`` moves unfinished folders to another machine through git.
 - ``sb3_log/<env steps at start>/progress.csv``: SB3's own logger (losses, entropy coefficient).
 """
 
@@ -555,14 +554,16 @@ def main(argv=None) -> int:
               "command resumes there", flush=True)
         return 3
     if stop.signal is not None:  # the signal came after the last update: finish as usual
-        print(f"{signal.Signals(stop.signal).name} came after the last update; finishing", flush=True)
+        print(f"{signal.Signals(stop.signal).name} came after the last update; finishing",
+              flush=True)
     logger.progress()
     train_wall = logger.wall_s()
     # The trained model's checkpoint, so that a kill during the held-out evaluation costs that
     # evaluation only (the same command then finds no steps left); removed at the end unless
     # --keep-checkpoint.
     last = find_checkpoint(out)
-    if last is None or json.loads((last / "state.json").read_text())["env_steps"] != model.num_timesteps:
+    last_steps = json.loads((last / "state.json").read_text())["env_steps"] if last else None
+    if last_steps != model.num_timesteps:
         logger.checkpoint()
     if args.halt_before_held_out:  # a test's stand-in for a kill in the held-out evaluation
         return 3

@@ -454,7 +454,8 @@ def test_carry_moves_unfinished_runs_through_a_branch_and_keeps_newer_ones(tmp_p
     p = sh(str(carry), "restore").stdout
     assert "a has a checkpoint at 400 env steps here (carried: 200); kept" in p
     assert "runs/baselines/b restored at 300 env steps" in p
-    assert json.loads((repo / "runs/baselines/a/checkpoint/state.json").read_text())["env_steps"] == 400
+    a_state = repo / "runs/baselines/a/checkpoint/state.json"
+    assert json.loads(a_state.read_text())["env_steps"] == 400
     assert (repo / "runs/baselines/b/metrics.csv").read_text() == "rows of 300\n"
     shutil.rmtree(repo / "runs")
     assert "restored at 200" in sh(str(carry), "restore").stdout
