@@ -42,14 +42,15 @@ save)
   for d in "$dir"/*/; do
     d="${d%/}"
     [ -f "$d/summary.json" ] && continue
-    [ "$(steps_of "$d")" -ge 0 ] || continue
+    steps="$(steps_of "$d")"
+    [ "$steps" -ge 0 ] || continue
     if [ -e "$d/lock" ] && ! flock -n "$d/lock" true; then
       echo "carry.sh: a train.py is still running on $d; stop it first (kill -TERM PID: it" \
         "writes a checkpoint and exits 3)" >&2
       exit 1
     fi
     git add -f -- "$d" ":!$d/checkpoint.new" ":!$d/lock"
-    runs+=("$(basename "$d")@$(steps_of "$d")")
+    runs+=("$(basename "$d")@$steps")
   done
   if [ ${#runs[@]} -eq 0 ]; then
     echo "carry.sh: no unfinished run with a checkpoint in $dir"
@@ -75,8 +76,8 @@ restore)
     carried="$(steps_of "$d")"
     if [ -f "$here/summary.json" ]; then
       echo "carry.sh: $here has finished here; kept"
-    elif [ -d "$here" ] && [ "$(steps_of "$here")" -ge "$carried" ]; then
-      echo "carry.sh: $here has a checkpoint at $(steps_of "$here") env steps here (carried: $carried); kept"
+    elif [ -d "$here" ] && local_steps="$(steps_of "$here")" && [ "$local_steps" -ge "$carried" ]; then
+      echo "carry.sh: $here has a checkpoint at $local_steps env steps here (carried: $carried); kept"
     else
       rm -rf "$here"
       mv "$d" "$here"

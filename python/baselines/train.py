@@ -298,7 +298,7 @@ class Logger:
     calls :meth:`on_step` after every lockstep and :meth:`on_rollout_start` between updates)."""
 
     def __init__(self, args, model, state: dict[str, Any], eval_kwargs: dict[str, Any],
-                 stop: StopSignal | None = None):
+                 stop: StopSignal, checkpoint_steps: int | None):
         self.args, self.model, self.stop = args, model, stop
         self.episodes = state["episodes"]
         self.evals = state["evals"]
@@ -318,6 +318,8 @@ class Logger:
         self.steps0 = steps
         self.last_print = self.t0
         self.halted = False
+        #: env steps of the folder's last checkpoint (the one resumed from), None before one.
+        self.checkpoint_steps = checkpoint_steps
 
     def wall_s(self) -> float:
         return self.wall0 + time.perf_counter() - self.t0
@@ -363,7 +365,7 @@ class Logger:
         """Between two updates (PPO: after one; SAC: after its gradient steps), where the model,
         its replay buffer and the logs agree: the checkpoint's moment."""
         steps = self.model.num_timesteps
-        if self.stop is not None and self.stop.signal is not None:
+        if self.stop.signal is not None:
             self.checkpoint()
             self.halted = True
             return
@@ -398,6 +400,7 @@ class Logger:
             os.replace(out / CKPT, old)
         os.replace(new, out / CKPT)
         shutil.rmtree(old, ignore_errors=True)
+        self.checkpoint_steps = int(self.model.num_timesteps)
 
     def policy(self, obs, env):
         return self.model.predict(obs, deterministic=True)[0]
@@ -538,7 +541,8 @@ def main(argv=None) -> int:
 
     eval_kwargs = dict(env_kwargs, envs=args.envs)
     stop = StopSignal()
-    logger = Logger(args, model, state, eval_kwargs, stop)
+    logger = Logger(args, model, state, eval_kwargs, stop,
+                    checkpoint_steps=state["env_steps"] if ckpt is not None else None)
     remaining = args.env_steps - model.num_timesteps
     try:
         if remaining > 0:
@@ -548,10 +552,9 @@ def main(argv=None) -> int:
         logger.close()
         stop.restore()
     if logger.halted:
-        ckpt_steps = json.loads((out / CKPT / "state.json").read_text())["env_steps"]
         why = f" ({signal.Signals(stop.signal).name})" if stop.signal is not None else ""
-        print(f"{out}: halted{why} after the checkpoint at {ckpt_steps} env steps; the same "
-              "command resumes there", flush=True)
+        print(f"{out}: halted{why} after the checkpoint at {logger.checkpoint_steps} env steps; "
+              "the same command resumes there", flush=True)
         return 3
     if stop.signal is not None:  # the signal came after the last update: finish as usual
         print(f"{signal.Signals(stop.signal).name} came after the last update; finishing",
@@ -561,9 +564,7 @@ def main(argv=None) -> int:
     # The trained model's checkpoint, so that a kill during the held-out evaluation costs that
     # evaluation only (the same command then finds no steps left); removed at the end unless
     # --keep-checkpoint.
-    last = find_checkpoint(out)
-    last_steps = json.loads((last / "state.json").read_text())["env_steps"] if last else None
-    if last_steps != model.num_timesteps:
+    if logger.checkpoint_steps != model.num_timesteps:
         logger.checkpoint()
     if args.halt_before_held_out:  # a test's stand-in for a kill in the held-out evaluation
         return 3

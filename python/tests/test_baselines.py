@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -448,8 +449,6 @@ def test_carry_moves_unfinished_runs_through_a_branch_and_keeps_newer_ones(tmp_p
 
     a_model = (repo / "runs/baselines/a/checkpoint/model.zip").read_bytes()
     run("a", 400)  # a goes on here; b is lost with the machine
-    import shutil
-
     shutil.rmtree(repo / "runs/baselines/b")
     p = sh(str(carry), "restore").stdout
     assert "a has a checkpoint at 400 env steps here (carried: 200); kept" in p
